@@ -1,0 +1,346 @@
+"""td3bc_pp.py checked against the paper (GP Eq. 10, CR Eq. 12/14) and an independent TD3+BC."""
+import copy
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(__file__))
+import td3bc_pp as T  # noqa: E402
+from helpers import write_dataset  # noqa: E402
+
+FAST = ["--batch-size", "64", "--gp-repeats", "4", "--eval-episodes", "1", "--diag-size", "50"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return str(write_dataset(tmp_path_factory.mktemp("data") / "hopper.npz", n=1500))
+
+
+# ---------------------------------------------------------------- GP (Eq. 10)
+class LinearCritic(nn.Module):
+    """Q_i(s, a) = c_i . a + sum(s): grad_a Q_i = c_i everywhere, known in closed form."""
+
+    def __init__(self, c1, c2):
+        super().__init__()
+        self.c1, self.c2 = nn.Parameter(torch.tensor(c1)), nn.Parameter(torch.tensor(c2))
+
+    def forward(self, s, a, a2=None):
+        a2 = a if a2 is None else a2
+        return a @ self.c1 + s.sum(-1), a2 @ self.c2 + s.sum(-1)
+
+
+def test_gp_value_matches_closed_form():
+    critic = LinearCritic([3.0, 4.0], [0.6, 0.8])  # norms 5 and 1
+    s, a = torch.randn(32, 3), torch.rand(32, 2)
+    gp, norms = T.gradient_penalty(critic, s, a, k=1.0)
+    assert torch.allclose(norms[0], torch.full((32,), 5.0)) and torch.allclose(norms[1], torch.ones(32))
+    assert gp.item() == pytest.approx((5 - 1) ** 2 + 0.0)
+    gp_k2, _ = T.gradient_penalty(critic, s, a, k=2.0)
+    assert gp_k2.item() == pytest.approx((5 - 2) ** 2)
+
+
+def test_gp_is_zero_below_k():
+    critic = LinearCritic([0.3, 0.4], [0.1, -0.2])
+    gp, _ = T.gradient_penalty(critic, torch.randn(8, 3), torch.rand(8, 2), k=1.0)
+    assert gp.item() == 0.0
+
+
+def test_gp_gradient_reaches_critic_parameters():
+    critic = LinearCritic([3.0, 4.0], [0.6, 0.8])
+    gp, _ = T.gradient_penalty(critic, torch.randn(16, 3), torch.rand(16, 2), k=1.0)
+    gp.backward()
+    # d/dc relu(|c| - k)^2 = 2 (|c| - k) c / |c|
+    assert torch.allclose(critic.c1.grad, 2 * (5 - 1) * torch.tensor([3.0, 4.0]) / 5)
+    assert torch.allclose(critic.c2.grad, torch.zeros(2))  # |c2| = k: no penalty, no gradient
+
+
+def test_gp_on_mlp_critic_matches_separate_gradients():
+    torch.manual_seed(0)
+    critic = T.Critic(5, 3)
+    s, a = torch.randn(64, 5), torch.rand(64, 3) * 2 - 1
+    gp, norms = T.gradient_penalty(critic, s, a, k=0.01)
+    # independent: each critic's gradient on its own
+    ar = a.clone().requires_grad_(True)
+    g1 = torch.autograd.grad(critic.q1(torch.cat([s, ar], -1)).sum(), ar)[0].norm(dim=-1)
+    g2 = torch.autograd.grad(critic.q2(torch.cat([s, ar], -1)).sum(), ar)[0].norm(dim=-1)
+    assert torch.allclose(norms, torch.stack([g1, g2]), atol=1e-6)
+    assert gp.item() == pytest.approx((F.relu(g1 - 0.01) ** 2 + F.relu(g2 - 0.01) ** 2).mean().item(), rel=1e-5)
+    gp.backward()
+    for q in (critic.q1, critic.q2):
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in (q[2].weight, q[4].weight))
+
+
+def test_gp_random_actions_fill_the_box_with_repeated_states():
+    s, a = torch.randn(10, 4), torch.zeros(10, 2)
+    s_rep, a_rep = T.gp_actions("random", s, a, None, repeats=16, max_action=2.0)
+    assert s_rep.shape == (160, 4) and a_rep.shape == (160, 2)
+    assert torch.equal(s_rep[:10], s) and torch.equal(s_rep[150:], s)
+    assert a_rep.min() >= -2.0 and a_rep.max() <= 2.0 and a_rep.min() < -1.0 and a_rep.max() > 1.0
+
+
+# ---------------------------------------------------------------- CR (Eq. 12)
+def test_cr_weights_min_max():
+    q = torch.tensor([1.0, 2.0, 3.0, 5.0], requires_grad=True)
+    w = T.cr_weights(q)
+    assert torch.allclose(w, torch.tensor([0.0, 0.25, 0.5, 1.0]))
+    assert not w.requires_grad
+
+
+def test_cr_weights_range_and_extremes():
+    q = torch.randn(256) * 50 + 7
+    w = T.cr_weights(q)
+    assert w.min() >= 0 and w.max() <= 1
+    assert w[q.argmin()] == 0 and w[q.argmax()] == 1
+
+
+def test_cr_weights_constant_batch_is_one():
+    w = T.cr_weights(torch.full((8,), 3.0))
+    assert torch.equal(w, torch.ones(8))
+
+
+def test_cr_weight_multiplies_per_sample_bc_term():
+    torch.manual_seed(0)
+    actor, critic = T.Actor(3, 2, 1.0), T.Critic(3, 2)
+    s, a = torch.randn(4, 3), torch.rand(4, 2) * 2 - 1
+    w = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    loss, _ = T.actor_loss_fn(actor, critic, s, a, alpha=0.0, w=w)  # alpha 0: BC term only
+    assert loss.item() == pytest.approx(((actor(s)[1] - a[1]) ** 2).mean().item() / 4, rel=1e-6)
+
+
+# ---------------------------------------------------------------- TD3+BC equivalence
+def reference_td3bc_step(it, batch, nets, opts, alpha=2.5, discount=0.99, tau=0.005):
+    """TD3+BC's train() as in Fujimoto & Gu (2021), written independently of td3bc_pp."""
+    actor, critic, actor_t, critic_t = nets
+    s, a, r, s2, nd = batch
+    with torch.no_grad():
+        noise = (torch.randn_like(a) * 0.2).clamp(-0.5, 0.5)
+        a2 = (actor_t(s2) + noise).clamp(-1, 1)
+        t1 = critic_t.q1(torch.cat([s2, a2], 1))
+        t2 = critic_t.q2(torch.cat([s2, a2], 1))
+        y = r[:, None] + nd[:, None] * discount * torch.min(t1, t2)
+    c1, c2 = critic.q1(torch.cat([s, a], 1)), critic.q2(torch.cat([s, a], 1))
+    critic_loss = F.mse_loss(c1, y) + F.mse_loss(c2, y)
+    opts[1].zero_grad()
+    critic_loss.backward()
+    opts[1].step()
+    actor_loss = None
+    if it % 2 == 0:
+        pi = actor(s)
+        q = critic.q1(torch.cat([s, pi], 1))
+        lmbda = alpha / q.abs().mean().detach()
+        actor_loss = -lmbda * q.mean() + F.mse_loss(pi, a)
+        opts[0].zero_grad()
+        actor_loss.backward()
+        opts[0].step()
+        for net, tgt in ((actor, actor_t), (critic, critic_t)):
+            for p, tp in zip(net.parameters(), tgt.parameters()):
+                tp.data.copy_(tau * p.data + (1 - tau) * tp.data)
+    return critic_loss.item(), None if actor_loss is None else actor_loss.item()
+
+
+def make_nets(seed=0, obs_dim=5, act_dim=3):
+    torch.manual_seed(seed)
+    actor, critic = T.Actor(obs_dim, act_dim, 1.0), T.Critic(obs_dim, act_dim)
+    nets = (actor, critic, copy.deepcopy(actor), copy.deepcopy(critic))
+    opts = (torch.optim.Adam(actor.parameters(), lr=3e-4), torch.optim.Adam(critic.parameters(), lr=3e-4))
+    return nets, opts
+
+
+def test_gp0_nocr_equals_independent_td3bc():
+    args = T.parse_args(["--dataset", "x", "--gp-lambda", "0", "--no-cr"])
+    T.resolve_preset(args, "Hopper-v5")
+    ours, ours_opt = make_nets()
+    ref = copy.deepcopy(ours)
+    ref_opt = (torch.optim.Adam(ref[0].parameters(), lr=3e-4), torch.optim.Adam(ref[1].parameters(), lr=3e-4))
+    g = torch.Generator().manual_seed(1)
+    for it in range(1, 7):
+        batch = (torch.randn(32, 5, generator=g), torch.rand(32, 3, generator=g) * 2 - 1,
+                 torch.randn(32, generator=g), torch.randn(32, 5, generator=g),
+                 (torch.rand(32, generator=g) > 0.1).float())
+        stats = {}
+        torch.manual_seed(100 + it)
+        T.update(it, batch, ours, ours_opt, args, 1.0, stats)
+        torch.manual_seed(100 + it)
+        c_ref, a_ref = reference_td3bc_step(it, batch, ref, ref_opt)
+        assert stats["losses/critic"].item() == pytest.approx(c_ref, rel=1e-5)
+        if a_ref is not None:
+            assert stats["losses/actor"].item() == pytest.approx(a_ref, rel=1e-5)
+    for net_a, net_b in zip(ours, ref):
+        for p, q in zip(net_a.parameters(), net_b.parameters()):
+            assert torch.allclose(p, q, atol=1e-6)
+
+
+def test_gp_adds_lambda_times_penalty_to_critic_step():
+    """With GP on, the critic's gradient is that of MSE + lambda_GP * Eq. 10 on the GP pairs."""
+    args = T.parse_args(["--dataset", "x", "--gp-lambda", "3", "--gp-k", "0", "--gp-actions", "dataset",
+                         "--gp-every", "1", "--no-cr"])
+    T.resolve_preset(args, "Hopper-v5")
+    nets, _ = make_nets()
+    critic0 = copy.deepcopy(nets[1])
+    sgd = (torch.optim.SGD(nets[0].parameters(), lr=0.0), torch.optim.SGD(nets[1].parameters(), lr=1.0))
+    batch = (torch.randn(16, 5), torch.rand(16, 3) * 2 - 1, torch.randn(16), torch.randn(16, 5), torch.ones(16))
+    torch.manual_seed(7)
+    T.update(1, batch, nets, sgd, args, 1.0, {})
+    torch.manual_seed(7)
+    y = T.td3_target(nets[3], nets[2], batch[2], batch[3], batch[4], 0.99, 0.2, 0.5, 1.0)
+    q1, q2 = critic0(batch[0], batch[1])
+    gp, _ = T.gradient_penalty(critic0, batch[0], batch[1], 0.0)
+    (F.mse_loss(q1, y) + F.mse_loss(q2, y) + 3 * gp).backward()
+    for p_new, p_old in zip(nets[1].parameters(), critic0.parameters()):
+        assert torch.allclose(p_new, p_old.detach() - p_old.grad, atol=1e-5)
+
+
+# ---------------------------------------------------------------- flags and data
+def test_paper_preset_and_explicit_override():
+    args = T.parse_args(["--dataset", "x", "--preset", "paper"])
+    T.resolve_preset(args, "AdroitHandRelocate-v1")
+    assert (args.alpha, args.gp_lambda) == (0.02, 0.1)
+    args = T.parse_args(["--dataset", "x", "--preset", "paper", "--alpha", "1.0"])
+    T.resolve_preset(args, "AdroitHandHammer-v1")
+    assert (args.alpha, args.gp_lambda) == (1.0, 1.0)
+    args = T.parse_args(["--dataset", "x"])
+    T.resolve_preset(args, "Walker2d-v5")
+    assert (args.alpha, args.gp_lambda, args.cr) == (2.5, 1.0, True)
+
+
+def test_split_holds_out_and_top_percent_keeps_highest_rewards():
+    n = 1000
+    data = {"observations": np.arange(n, dtype=np.float32)[:, None], "actions": np.zeros((n, 1), np.float32),
+            "rewards": np.arange(n, dtype=np.float32), "next_observations": np.zeros((n, 1), np.float32),
+            "terminals": np.zeros(n, bool), "timeouts": np.zeros(n, bool), "is_expert": np.arange(n) < 600}
+    train, held = T.split_data(data, diag_size=20, top_percent=None, seed=0)
+    assert len(held["expert"]["observations"]) == 20 and len(held["nonexpert"]["observations"]) == 20
+    held_obs = set(np.concatenate([held[k]["observations"][:, 0] for k in held]).tolist())
+    assert held_obs.isdisjoint(train["observations"][:, 0].tolist()) and len(train["rewards"]) == 960
+    assert all(o < 600 for o in held["expert"]["observations"][:, 0])
+    train, _ = T.split_data(data, diag_size=0, top_percent=30, seed=0)
+    assert sorted(train["rewards"].tolist()) == list(range(700, 1000))
+
+
+def test_algo_names_of_baselines():
+    def name(*flags):
+        args = T.parse_args(["--dataset", "x", *flags])
+        T.resolve_preset(args, "Hopper-v5")
+        return T.algo_name(args)
+    assert name() == "TD3BC++" and name("--gp-lambda", "0", "--no-cr") == "TD3+BC"
+    assert name("--no-cr") == "TD3+BC+GP" and name("--gp-lambda", "0") == "TD3+BC+CR"
+    assert name("--alpha", "0", "--gp-lambda", "0", "--no-cr") == "BC"
+    assert name("--alpha", "0", "--top-percent", "50") == "%BC"
+
+
+# ---------------------------------------------------------------- real runs
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def run(dataset, tmp, name, *extra):
+    assert T.main(["--dataset", dataset, "--runs-dir", str(tmp), "--run-name", name, *FAST, *extra]) == 0
+    return os.path.join(str(tmp), name)
+
+
+def test_short_real_run_writes_outputs_and_is_reproducible(dataset, tmp_path):
+    flags = ["--total-updates", "200", "--eval-every", "100", "--save-every", "100", "--seed", "3"]
+    a = run(dataset, tmp_path, "a", *flags)
+    rows = read_csv(os.path.join(a, "progress.csv"))
+    assert [r["step"] for r in rows] == ["100", "200"]
+    for key in T.CSV_FIELDS:
+        assert rows[-1][key] != "", key
+    assert np.isfinite(float(rows[-1]["eval/normalized_score"]))
+    assert float(rows[-1]["losses/gp"]) >= 0 and 0 <= float(rows[-1]["cr/weight_mean"]) <= 1
+    config = json.load(open(os.path.join(a, "config.json")))
+    assert config["algo"] == "TD3BC++" and config["gp_lambda"] == 1.0 and config["env_id"] == "Hopper-v5"
+    # policy.pt: documented format, loads with weights_only=True and acts like the trained actor
+    pol = torch.load(os.path.join(a, "policy.pt"), weights_only=True)
+    assert pol["format"] == "policy-v1" and pol["output"] == "tanh" and pol["env_id"] == "Hopper-v5"
+    net = T.mlp(pol["obs_dim"], pol["act_dim"])
+    net.load_state_dict(pol["actor"])
+    obs = torch.randn(4, pol["obs_dim"])
+    act = pol["max_action"] * torch.tanh(net((obs - pol["obs_mean"]) / pol["obs_std"]))
+    assert act.shape == (4, 3) and act.abs().max() <= 1
+    q = np.load(os.path.join(a, "q_values.npz"), allow_pickle=False)
+    assert q["q_expert"].shape[0] == 2 and q["q_nonexpert"].shape[0] == 2
+    # same seed twice: identical CSV; resume from the checkpoint at 100: identical later rows
+    b = run(dataset, tmp_path, "b", *flags)
+    assert open(os.path.join(a, "progress.csv")).read() == open(os.path.join(b, "progress.csv")).read()
+    with open(os.path.join(b, "progress.csv"), "w") as f:
+        f.write("damaged")  # the resumed run must rebuild its rows from the checkpoint
+    assert T.main(["--resume", b]) == 0
+    assert open(os.path.join(a, "progress.csv")).read() == open(os.path.join(b, "progress.csv")).read()
+
+
+def test_baseline_runs_bc_and_top_percent(dataset, tmp_path):
+    d = run(dataset, tmp_path, "bc", "--total-updates", "20", "--eval-every", "20", "--alpha", "0",
+            "--gp-lambda", "0", "--no-cr", "--top-percent", "50")
+    rows = read_csv(os.path.join(d, "progress.csv"))
+    assert rows[0]["losses/gp"] == "" and float(rows[0]["cr/weight_mean"]) == 1.0
+    assert json.load(open(os.path.join(d, "config.json")))["algo"] == "%BC"
+
+
+# ---------------------------------------------------------------- bad input
+def bad(tmp_path, dataset, *flags, match):
+    runs = tmp_path / "runs"
+    with pytest.raises(T.UsageError, match=match):
+        T.main(["--dataset", dataset, "--runs-dir", str(runs), "--run-name", "x", *flags])
+    assert not (runs / "x").exists()
+
+
+@pytest.mark.parametrize("flags,match", [
+    (["--batch-size", "0"], "batch-size"), (["--tau", "2"], "tau"), (["--gp-lambda", "-1"], "gp-lambda"),
+    (["--discount", "1"], "discount"), (["--top-percent", "0"], "top-percent"), (["--gp-every", "0"], "gp-every"),
+    (["--alpha", "nan"], "alpha"), (["--env-id", "NoSuchEnv-v9"], "cannot make env"),
+    (["--env-id", "Walker2d-v5"], "dim"),
+])
+def test_bad_flags(tmp_path, dataset, flags, match):
+    bad(tmp_path, dataset, *flags, match=match)
+
+
+def test_bad_files(tmp_path, dataset):
+    bad(tmp_path, str(tmp_path / "missing.npz"), match="not found")
+    (tmp_path / "garbage.npz").write_bytes(b"not a zip file")
+    bad(tmp_path, str(tmp_path / "garbage.npz"), match="cannot read")
+    good = dict(np.load(dataset, allow_pickle=False))
+    cases = {
+        "missing key": ({k: v for k, v in good.items() if k != "is_expert"}, "lacks the keys"),
+        "dtype": (dict(good, observations=good["observations"].astype(np.float64)), "dtype float64"),
+        "shape": (dict(good, rewards=good["rewards"][:, None]), "shape"),
+        "length": (dict(good, terminals=good["terminals"][:-1]), "shape"),
+        "nan": (dict(good, rewards=np.where(np.arange(len(good["rewards"])) == 5, np.nan,
+                                            good["rewards"]).astype(np.float32)), "NaN"),
+        "inf": (dict(good, next_observations=good["next_observations"] * np.float32(np.inf)), "NaN or inf"),
+        "action bound": (dict(good, actions=good["actions"] * np.float32(3)), "outside the action"),
+        "metadata": (dict(good, metadata=np.array(json.dumps({"format": "other"}))), "format"),
+        "metadata json": (dict(good, metadata=np.array("{not json")), "JSON"),
+    }
+    for name, (arrays, match) in cases.items():
+        path = tmp_path / f"{name.replace(' ', '_')}.npz"
+        np.savez(path, **arrays)
+        bad(tmp_path, str(path), match=match)
+
+
+def test_existing_run_dir_and_missing_resume(tmp_path, dataset):
+    (tmp_path / "runs" / "x").mkdir(parents=True)
+    with pytest.raises(T.UsageError, match="exists"):
+        T.main(["--dataset", dataset, "--runs-dir", str(tmp_path / "runs"), "--run-name", "x"])
+    with pytest.raises(T.UsageError, match="not a run folder"):
+        T.main(["--resume", str(tmp_path / "nothing")])
+    with pytest.raises(T.UsageError, match="required"):
+        T.main([])
+
+
+def test_cli_error_is_one_line_exit_2(tmp_path):
+    p = subprocess.run([sys.executable, os.path.join(ROOT, "td3bc_pp.py"), "--dataset", str(tmp_path / "no.npz")],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 2
+    assert p.stderr.strip().count("\n") == 0 and p.stderr.startswith("error: ") and "Traceback" not in p.stderr
+    assert not (tmp_path / "runs").exists()
