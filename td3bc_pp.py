@@ -12,8 +12,9 @@ Baselines are one flag away (README, "Baselines"):
     TD3+BC    ... --gp-lambda 0 --no-cr        +GP only  ... --no-cr     +CR only  ... --gp-lambda 0
     BC        ... --alpha 0 --gp-lambda 0 --no-cr     %BC / %TD3+BC  add --top-percent X
 
-Equation numbers follow the paper's numbered equations in order of appearance: Eq. 4 is TD3+BC,
-Eq. 10 the gradient penalty, Eq. 12 the min-max weight W, Eq. 14 TD3+BC with constraint relaxation.
+Equation numbers count the paper's numbered equations in order of appearance (the Fisher-BRC one
+is unnumbered): Eq. 4 is TD3+BC, Eq. 10 the gradient penalty (label euqation:gradient_penalty),
+Eq. 12 the min-max weight W, Eq. 14 TD3+BC with constraint relaxation.
 """
 import argparse
 import csv
@@ -75,15 +76,19 @@ def parse_args(argv=None):
     g.add_argument("--policy-noise", type=float, default=0.2, help="target smoothing noise, x max_action")
     g.add_argument("--noise-clip", type=float, default=0.5, help="x max_action")
     g.add_argument("--policy-freq", type=int, default=2, help="actor and target update every N critic steps")
-    g.add_argument("--alpha", type=float, default=None, help="Eq. 4 alpha; 0 = entire BC (default 2.5)")
+    g.add_argument("--alpha", type=float, default=None,
+                   help="Eq. 4 alpha; 0 = entire BC; unset: 2.5, or Table 6 with --preset paper")
     g.add_argument("--normalize-states", action=argparse.BooleanOptionalAction, default=True)
     g = p.add_argument_group("TD3BC++ (Gao et al. 2022)")
-    g.add_argument("--gp-lambda", type=float, default=None, help="lambda_GP of Eq. 10; 0 = no GP (default 1)")
+    g.add_argument("--gp-lambda", type=float, default=None,
+                   help="lambda_GP of Eq. 10; 0 = no GP; unset: 1, or Table 6 with --preset paper")
     g.add_argument("--gp-k", type=float, default=1.0, help="gradient-norm threshold k of Eq. 10")
     g.add_argument("--gp-every", type=int, default=5, help="GP every N critic updates (paper: N = 5)")
     g.add_argument("--gp-repeats", type=int, default=16, help="batch states repeated N times for GP")
     g.add_argument("--gp-actions", type=str, default="random", choices=["random", "policy", "dataset"],
                    help="GP actions: uniform in the action box (paper), pi(s), or the dataset action")
+    g.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=False,
+                   help="faster closed-form grad_a Q of the ReLU critic instead of double backward")
     g.add_argument("--cr", action=argparse.BooleanOptionalAction, default=True,
                    help="critic-weighted constraint relaxation of the BC term (Eq. 14)")
     g.add_argument("--preset", type=str, default="none", choices=["none", "paper"],
@@ -276,18 +281,43 @@ def td3_target(critic_target, actor_target, r, s2, not_done, discount, policy_no
     return r + not_done * discount * torch.min(q1, q2)
 
 
-def gradient_penalty(critic, s, a, k):
-    """Eq. 10 without lambda_GP: mean over (s, a) of sum_i ReLU(||grad_a Q_i(s, a)||_2 - k)^2.
+def action_gradients(critic, s, a, closed_form=False):
+    """(grad_a Q1(s, a), grad_a Q2(s, a)), differentiable w.r.t. the critic's weights.
 
-    Both critics' action-gradients come from one backward pass: each critic gets its own leaf copy
-    of the actions. create_graph=True makes the penalty differentiable w.r.t. the critic's weights.
-    Returns (penalty, per-pair gradient norms of shape (2, B)) for logging.
+    Default: autograd with create_graph=True (double backward). Both critics' gradients come from
+    one backward pass, each critic getting its own leaf copy of the actions.
+    closed_form=True (--gp-closed-form, faster): see relu_mlp_input_grad; equal up to float rounding.
     """
+    if closed_form:
+        return tuple(relu_mlp_input_grad(q, torch.cat([s, a], -1))[:, s.shape[1]:] for q in (critic.q1, critic.q2))
     a1 = a.detach().clone().requires_grad_(True)
     a2 = a.detach().clone().requires_grad_(True)
     q1, q2 = critic(s, a1, a2)
-    g1, g2 = torch.autograd.grad(q1.sum() + q2.sum(), (a1, a2), create_graph=True)
-    norms = torch.stack([g1.norm(dim=-1), g2.norm(dim=-1)])
+    return torch.autograd.grad(q1.sum() + q2.sum(), (a1, a2), create_graph=True)
+
+
+def relu_mlp_input_grad(net, x):
+    """Input gradient of a scalar ReLU MLP in closed form: W_0^T D_1 W_1^T D_2 ... W_L^T, with D_i
+    the diagonal 0/1 ReLU masks at x. The masks are piecewise constant (zero derivative), so the
+    result is differentiable w.r.t. the weights exactly as double backward makes it, at about two
+    thirds of the cost (no second pass through the forward graph)."""
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    masks = []
+    with torch.no_grad():
+        for layer in linears[:-1]:
+            x = layer(x)
+            masks.append(x > 0)
+            x = x.relu()
+    v = linears[-1].weight  # (1, h_L)
+    for layer, mask in zip(reversed(linears[:-1]), reversed(masks)):
+        v = (v * mask) @ layer.weight
+    return v
+
+
+def gradient_penalty(critic, s, a, k, closed_form=False):
+    """Eq. 10 without lambda_GP: mean over (s, a) of sum_i ReLU(||grad_a Q_i(s, a)||_2 - k)^2.
+    Returns (penalty, per-pair gradient norms of shape (2, B)) for logging."""
+    norms = torch.stack([g.norm(dim=-1) for g in action_gradients(critic, s, a, closed_form)])
     return F.relu(norms - k).pow(2).sum(0).mean(), norms.detach()
 
 
@@ -338,8 +368,8 @@ def update(it, batch, nets, opts, args, max_action, stats):
     accumulate(stats, "values/q_mean", (q1 + q2).mean() / 2)
     # + GP (Eq. 10), every gp_every critic updates
     if args.gp_lambda > 0 and it % args.gp_every == 0:
-        gp, norms = gradient_penalty(critic, *gp_actions(args.gp_actions, s, a, actor, args.gp_repeats,
-                                                         max_action), args.gp_k)
+        s_gp, a_gp = gp_actions(args.gp_actions, s, a, actor, args.gp_repeats, max_action)
+        gp, norms = gradient_penalty(critic, s_gp, a_gp, args.gp_k, args.gp_closed_form)
         critic_loss = critic_loss + args.gp_lambda * gp
         accumulate(stats, "losses/gp", gp)
         accumulate(stats, "gp/grad_norm_mean", norms.mean())
@@ -383,6 +413,8 @@ def read_stats(stats):
 # ----------------------------------------------------------------------------------------------
 def evaluate(actor, env, episodes, seed, obs_mean, obs_std, device):
     """Deterministic episodes; episode i of every evaluation starts from env seed `seed + i`."""
+    if episodes == 0:
+        return float("nan"), float("nan")
     returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)

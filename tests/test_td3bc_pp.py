@@ -344,3 +344,34 @@ def test_cli_error_is_one_line_exit_2(tmp_path):
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0 and p.stderr.startswith("error: ") and "Traceback" not in p.stderr
     assert not (tmp_path / "runs").exists()
+
+
+# ---------------------------------------------------------------- fast path (--gp-closed-form)
+def test_closed_form_action_gradient_equals_autograd():
+    torch.manual_seed(0)
+    critic = T.Critic(7, 3)
+    s, a = torch.randn(128, 7), torch.rand(128, 3) * 2 - 1
+    for g_auto, g_closed in zip(T.action_gradients(critic, s, a), T.action_gradients(critic, s, a, True)):
+        assert torch.allclose(g_auto, g_closed, atol=1e-6)
+
+
+def test_closed_form_gp_gives_same_losses_over_100_updates():
+    args = T.parse_args(["--dataset", "x", "--gp-every", "2", "--gp-repeats", "4", "--gp-k", "0.05"])
+    T.resolve_preset(args, "Hopper-v5")
+    losses = []
+    for closed in (False, True):
+        args.gp_closed_form = closed
+        nets, opts = make_nets(obs_dim=11, act_dim=3)
+        g = torch.Generator().manual_seed(5)
+        torch.manual_seed(5)
+        out = []
+        for it in range(1, 101):
+            batch = (torch.randn(64, 11, generator=g), torch.rand(64, 3, generator=g) * 2 - 1,
+                     torch.randn(64, generator=g), torch.randn(64, 11, generator=g), torch.ones(64))
+            stats = {}
+            T.update(it, batch, nets, opts, args, 1.0, stats)
+            out.append([stats[k].item() for k in ("losses/critic", "losses/gp", "losses/actor") if k in stats])
+        losses.append(out)
+    assert any(len(row) == 3 for row in losses[0]) and losses[0][-1][0] > 0
+    for row_a, row_b in zip(*losses):
+        assert np.allclose(row_a, row_b, rtol=1e-5, atol=1e-5)

@@ -1,0 +1,169 @@
+"""Updates per second of td3bc_pp.py and bear_pp.py, with FLOPs and the fraction of the matmul peak.
+
+    python benchmarks/throughput.py                       # CPU, 1 thread (and CUDA when present)
+    python benchmarks/throughput.py --modes td3bc td3bc_pp --repeats 3 --updates 50
+
+Each mode runs the scripts' own `update` function exactly as their main loops do: a synthetic
+dataset of walker2d dims (17 obs, 6 act) and size 1M lives on the device, indices are drawn there,
+and the update needs no host sync. Timing is after warm-up, the median of several repeats.
+Output: a table, then one JSON line per mode.
+"""
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import td3bc_pp  # noqa: E402
+
+OBS, ACT, B = 17, 6, 256
+# mode -> (script, extra flags)
+MODES = {
+    "td3bc": ("td3bc_pp", ["--gp-lambda", "0", "--no-cr"]),
+    "td3bc_pp": ("td3bc_pp", []),
+    "td3bc_pp_closed": ("td3bc_pp", ["--gp-closed-form"]),
+    "bear": ("bear_pp", ["--gp-lambda", "0", "--no-cr"]),
+    "bear_pp": ("bear_pp", []),
+    "bear_pp_closed": ("bear_pp", ["--gp-closed-form"]),
+}
+
+
+def macs(sizes):
+    """Multiply-accumulates of one forward pass of an MLP with these layer sizes, per sample."""
+    return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def flops_per_update(mode, args):
+    """FLOPs from the layer sizes (2 per MAC; a backward pass costs 2 forwards). Elementwise work is
+    left out, so the achieved GFLOP/s is a lower bound."""
+    critic, actor = macs([OBS + ACT, 256, 256, 1]), macs([OBS, 256, 256, ACT])
+    if mode.startswith("td3bc"):
+        f = B * (actor + 2 * critic)                          # target: pi'(s'), Q1', Q2'
+        f += B * 2 * critic * 3                               # critic forward + backward
+        f += B * (actor + critic) * 3 / args.policy_freq      # actor loss through Q1
+    else:
+        vae_enc, vae_dec = macs([OBS + ACT, 750, 750, 2 * 2 * ACT]), macs([OBS + 2 * ACT, 750, 750, ACT])
+        gauss = macs([OBS, 256, 256, 2 * ACT])
+        f = B * (vae_enc + vae_dec) * 3                       # VAE forward + backward
+        f += 10 * B * (gauss + 2 * critic)                    # target: 10 samples at s'
+        f += B * 2 * critic * 3                               # critic forward + backward
+        f += 4 * B * (gauss * 3 + vae_dec)                    # MMD: 4 actor samples, 4 VAE samples
+        f += B * (gauss + 2 * critic) * 3                     # actor loss through min(Q1, Q2)
+    if args.gp_lambda > 0:
+        pairs = B * (args.gp_repeats if args.gp_actions == "random" else 1)
+        # The work itself, whatever the implementation: forward (for the ReLU masks), the input
+        # gradient (one more forward's worth) and its backward (two): 4 forwards per critic.
+        f += pairs * 2 * critic * 4 / args.gp_every
+    return 2 * f
+
+
+def matmul_peak(device, n=2048, reps=10):
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    best = float("inf")
+    for _ in range(reps):
+        sync(device)
+        t = time.perf_counter()
+        a @ b
+        sync(device)
+        best = min(best, time.perf_counter() - t)
+    return 2 * n ** 3 / best / 1e9
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def make_trainer(mode, device):
+    """The script's networks, optimisers and update step on a synthetic 1M dataset."""
+    name, flags = MODES[mode]
+    mod = __import__(name)
+    args = mod.parse_args(["--dataset", "synthetic", *flags])
+    mod.resolve_preset(args, "Walker2d-v5")
+    n = 1_000_000
+    g = torch.Generator(device="cpu").manual_seed(0)
+    data = (torch.randn(n, OBS, generator=g), torch.rand(n, ACT, generator=g) * 2 - 1,
+            torch.randn(n, generator=g), torch.randn(n, OBS, generator=g), torch.ones(n))
+    data = tuple(x.to(device) for x in data)
+    step = mod.make_benchmark_step(args, OBS, ACT, 1.0, device) if hasattr(mod, "make_benchmark_step") else None
+    if step is None:  # td3bc_pp: build exactly what main() builds
+        actor, critic = mod.Actor(OBS, ACT, 1.0).to(device), mod.Critic(OBS, ACT).to(device)
+        actor_t, critic_t = mod.Actor(OBS, ACT, 1.0).to(device), mod.Critic(OBS, ACT).to(device)
+        actor_t.load_state_dict(actor.state_dict())
+        critic_t.load_state_dict(critic.state_dict())
+        opts = (torch.optim.Adam(actor.parameters(), lr=3e-4), torch.optim.Adam(critic.parameters(), lr=3e-4))
+        nets = (actor, critic, actor_t, critic_t)
+
+        def step(it, batch, stats):
+            mod.update(it, batch, nets, opts, args, 1.0, stats)
+
+    def run(it0, k):
+        stats = {}
+        for it in range(it0, it0 + k):
+            idx = torch.randint(0, n, (B,), device=device)
+            step(it, tuple(x[idx] for x in data), stats)
+    return args, run
+
+
+def bench(mode, device, updates, repeats, warmup):
+    args, run = make_trainer(mode, device)
+    run(1, warmup)
+    times, it = [], warmup + 1
+    for _ in range(repeats):
+        sync(device)
+        t = time.perf_counter()
+        run(it, updates)
+        sync(device)
+        times.append(time.perf_counter() - t)
+        it += updates
+    return updates / statistics.median(times), flops_per_update(mode, args)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", type=str, default="auto", choices=["auto", "cpu", "cuda"],
+                   help="auto: CPU, and CUDA too when present")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    p.add_argument("--updates", type=int, default=100, help="updates per timed repeat")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=20)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    devices = [torch.device("cpu")] if args.device in ("auto", "cpu") else []
+    if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()):
+        devices.append(torch.device("cuda"))
+    results = []
+    for device in devices:
+        peak = matmul_peak(device)
+        hw = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu x{torch.get_num_threads()}"
+        for mode in args.modes:
+            try:
+                __import__(MODES[mode][0])
+            except ImportError:
+                print(f"skip {mode}: {MODES[mode][0]}.py not importable", file=sys.stderr)
+                continue
+            ups, flops = bench(mode, device, args.updates, args.repeats, args.warmup)
+            results.append({"mode": mode, "device": device.type, "hardware": hw, "updates_per_s": round(ups, 2),
+                            "gflop_per_update": round(flops / 1e9, 3), "gflops": round(ups * flops / 1e9, 2),
+                            "peak_gflops": round(peak, 2), "fraction_of_peak": round(ups * flops / 1e9 / peak, 3),
+                            "threads": torch.get_num_threads(), "torch": torch.__version__})
+    base = {r["device"]: r["updates_per_s"] for r in results if r["mode"] == "td3bc"}
+    print(f"{'mode':<17}{'device':<8}{'upd/s':>9}{'GFLOP/upd':>11}{'GFLOP/s':>9}{'peak':>8}{'of peak':>9}"
+          f"{'time vs td3bc':>15}")
+    for r in results:
+        ratio = base[r["device"]] / r["updates_per_s"] if r["device"] in base else float("nan")
+        r["time_ratio_vs_td3bc"] = round(ratio, 3)
+        print(f"{r['mode']:<17}{r['device']:<8}{r['updates_per_s']:>9.1f}{r['gflop_per_update']:>11.3f}"
+              f"{r['gflops']:>9.1f}{r['peak_gflops']:>8.1f}{100 * r['fraction_of_peak']:>8.0f}%{ratio:>15.2f}")
+    for r in results:
+        print(json.dumps(r))
+    return results
+
+
+if __name__ == "__main__":
+    main()
