@@ -286,7 +286,7 @@ def action_gradients(critic, s, a, closed_form=False):
 
     Default: autograd with create_graph=True (double backward). Both critics' gradients come from
     one backward pass, each critic getting its own leaf copy of the actions.
-    closed_form=True (--gp-closed-form, faster): see relu_mlp_input_grad; equal up to float rounding.
+    closed_form=True (--gp-closed-form): relu_mlp_input_grad, equal up to float rounding, faster.
     """
     if closed_form:
         return tuple(relu_mlp_input_grad(q, torch.cat([s, a], -1))[:, s.shape[1]:] for q in (critic.q1, critic.q2))
@@ -299,8 +299,9 @@ def action_gradients(critic, s, a, closed_form=False):
 def relu_mlp_input_grad(net, x):
     """Input gradient of a scalar ReLU MLP in closed form: W_0^T D_1 W_1^T D_2 ... W_L^T, with D_i
     the diagonal 0/1 ReLU masks at x. The masks are piecewise constant (zero derivative), so the
-    result is differentiable w.r.t. the weights exactly as double backward makes it, at about two
-    thirds of the cost (no second pass through the forward graph)."""
+    result is differentiable w.r.t. the weights exactly as double backward makes it. It is cheaper:
+    no second pass through the forward graph, and the first product is taken with the constant
+    mask, (m_L * w_L) @ W_{L-1} = m_L @ (w_L^T * W_{L-1}), which needs no gradient w.r.t. m_L."""
     linears = [m for m in net if isinstance(m, nn.Linear)]
     masks = []
     with torch.no_grad():
@@ -308,8 +309,8 @@ def relu_mlp_input_grad(net, x):
             x = layer(x)
             masks.append(x > 0)
             x = x.relu()
-    v = linears[-1].weight  # (1, h_L)
-    for layer, mask in zip(reversed(linears[:-1]), reversed(masks)):
+    v = masks[-1].to(x.dtype) @ (linears[-1].weight.T * linears[-2].weight)
+    for layer, mask in zip(reversed(linears[:-2]), reversed(masks[:-1])):
         v = (v * mask) @ layer.weight
     return v
 

@@ -55,9 +55,10 @@ def flops_per_update(mode, args):
         f += B * (gauss + 2 * critic) * 3                     # actor loss through min(Q1, Q2)
     if args.gp_lambda > 0:
         pairs = B * (args.gp_repeats if args.gp_actions == "random" else 1)
-        # The work itself, whatever the implementation: forward (for the ReLU masks), the input
-        # gradient (one more forward's worth) and its backward (two): 4 forwards per critic.
-        f += pairs * 2 * critic * 4 / args.gp_every
+        # Double backward: forward, input gradient (one forward's worth) and its backward (two),
+        # 4 forwards per critic and pair. The closed form needs 3: the forward for the masks, the
+        # mask-times-weights product and one weight-gradient product (see relu_mlp_input_grad).
+        f += pairs * 2 * critic * (3 if getattr(args, "gp_closed_form", False) else 4) / args.gp_every
     return 2 * f
 
 
