@@ -43,6 +43,9 @@ CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
               "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert"]
 
 
+CKPT_MODULES = ("actor", "critic", "actor_t", "critic_t", "opt_actor", "opt_critic")  # nets + optimisers
+
+
 class UsageError(Exception):
     """A problem the user can fix; main() prints it as one line and exits with code 2."""
 
@@ -575,9 +578,13 @@ def main(argv=None):
     if args.resume:
         if not os.path.isfile(ckpt_path):
             raise UsageError(f"'{run_dir}' has no checkpoint.pt yet; start it again without --resume")
-        ckpt = torch.load(ckpt_path, weights_only=True, map_location=device)
-        for module, key in zip(nets + opts, ("actor", "critic", "actor_t", "critic_t", "opt_actor", "opt_critic")):
-            module.load_state_dict(ckpt[key])
+        try:
+            ckpt = torch.load(ckpt_path, weights_only=True, map_location=device)
+            for module, key in zip(nets + opts, CKPT_MODULES):
+                module.load_state_dict(ckpt[key])
+        except Exception as e:
+            raise UsageError(f"cannot load '{ckpt_path}' ({type(e).__name__}: {e}); it is damaged or from "
+                             f"another version: start the run again without --resume")
         torch.set_rng_state(ckpt["rng_cpu"])
         if device.type == "cuda" and "rng_cuda" in ckpt:
             torch.cuda.set_rng_state(ckpt["rng_cuda"])
@@ -609,7 +616,8 @@ def main(argv=None):
             ret, ret_std = evaluate(actor, env, args.eval_episodes, args.seed + 100, obs_mean, obs_std, device)
             diag, qs = diagnostics(actor, critic, held)
             row = {"step": it, "eval/return": ret, "eval/return_std": ret_std,
-                   "eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min), **read_stats(stats), **diag}
+                   "eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min),
+                   **read_stats(stats), **diag}
             rows.append(row)
             write_csv(os.path.join(run_dir, "progress.csv"), rows)
             q_history["step"].append(it)
@@ -630,8 +638,7 @@ def main(argv=None):
         if args.save_every and (it % args.save_every == 0) and it < args.total_updates:
             ckpt = {"step": it, "rows": json.dumps(rows), "q_history": json.dumps(q_history), "stats": stats,
                     "rng_cpu": torch.get_rng_state(),
-                    **dict(zip(("actor", "critic", "actor_t", "critic_t", "opt_actor", "opt_critic"),
-                               (m.state_dict() for m in nets + opts)))}
+                    **{key: m.state_dict() for key, m in zip(CKPT_MODULES, nets + opts)}}
             if device.type == "cuda":
                 ckpt["rng_cuda"] = torch.cuda.get_rng_state()
             atomic_write(ckpt_path, lambda p: torch.save(ckpt, p))

@@ -1,0 +1,817 @@
+"""Build the contaminated datasets of Gao et al. (2022), "Robust Offline RL with Gradient Penalty and
+Constraint Relaxation" (Appendix A, Tables 3-4), and write them in the project's dataset format.
+
+A contaminated dataset is an expert dataset whose final X % of transitions are replaced by non-expert
+ones (ER: expert-random, EC: expert-cloned), or expert and medium data side by side (EM). Sources can
+be D4RL HDF5 files (read with h5py, no d4rl package), the paper's D4RL v0 files by name (downloaded
+once), Minari datasets, files in this format, uniform random actions or a saved policy rolled out in
+a gymnasium env. The output is one .npz file described in docs/datasets.md.
+
+    python make_contaminated.py --paper walker2d ER3 --out data/walker2d-ER3.npz
+    python make_contaminated.py --paper door EC5 --out data/door-EC5.npz
+    python make_contaminated.py --paper walker2d ER3 --local --out data/walker2d-ER3-local.npz
+    python make_contaminated.py --expert d4rl:walker2d_expert.hdf5 --non-expert random:Walker2d-v5 \\
+        --ratio 0.3 --out data/mine.npz
+"""
+import argparse
+import hashlib
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import time
+import urllib.request
+from fractions import Fraction
+from typing import NamedTuple
+
+import numpy as np
+
+VERSION = "1.0"
+FORMAT = "contaminated-v1"
+# The arrays of the format and their dtypes (docs/datasets.md).
+FLOAT_KEYS = ("observations", "actions", "rewards", "next_observations")
+BOOL_KEYS = ("terminals", "timeouts", "is_expert")
+
+
+class Task(NamedTuple):
+    env_id: str  # gymnasium id used for evaluation
+    ref_min: float  # D4RL reference scores (normalised score = 100 (R - min) / (max - min))
+    ref_max: float
+    limit: int  # D4RL episode limit, used by the qlearning rule on files without `timeouts`
+    obs_dim: int
+    act_dim: int
+
+
+# Every task's actions lie in [-1, 1], in D4RL and in the gymnasium envs alike.
+TASKS = {
+    "hopper": Task("Hopper-v5", -20.272305, 3234.3, 1000, 11, 3),
+    "walker2d": Task("Walker2d-v5", 1.629008, 4592.3, 1000, 17, 6),
+    "halfcheetah": Task("HalfCheetah-v5", -280.178953, 12135.0, 1000, 17, 6),
+    "door": Task("AdroitHandDoor-v1", -56.512833, 2880.5693087298737, 200, 39, 28),
+    "hammer": Task("AdroitHandHammer-v1", -274.856578, 12794.134825156867, 200, 46, 26),
+    "pen": Task("AdroitHandPen-v1", 96.262799, 3076.8331017826877, 100, 45, 24),
+    "relocate": Task("AdroitHandRelocate-v1", -6.425911, 4233.877797728884, 200, 39, 30),
+}
+MUJOCO = ("hopper", "walker2d", "halfcheetah")
+ADROIT = ("door", "hammer", "pen", "relocate")
+TASK_ALIASES = {"walker": "walker2d", "cheetah": "halfcheetah"}
+
+# The paper's D4RL v0 files by name, relative to D4RL's server (REFERENCE.md).
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl"
+D4RL_V0 = {f"{t}_{k}": f"gym_mujoco/{t}_{k}.hdf5"
+           for t in MUJOCO for k in ("expert", "random", "medium", "medium_expert")}
+D4RL_V0.update({f"{t}_expert": f"hand_dapg/{t}-v0_expert_clipped.hdf5" for t in ADROIT})
+D4RL_V0.update({f"{t}_cloned": f"hand_dapg/{t}-demos-v0-bc-combined.hdf5" for t in ADROIT})
+
+# Paper settings (Appendix A): ER-k / EC-k replace the final k*10 % of the expert data with the first
+# random (ER) or the last cloned (EC) transitions; EM puts expert and medium data side by side.
+SETTINGS = {f"E{c}{k}": (kind, Fraction(k, 10), part) for c, kind, part in
+            (("R", "random", "first"), ("C", "cloned", "last")) for k in (1, 3, 5, 7)}
+SETTINGS["EM"] = ("medium", None, None)
+
+# A D4RL v0 medium-expert file is two 1M-row files one after the other (D4RL issue #19 shows rows
+# [0, 1e6) of hopper-medium-expert-v0 equal hopper-expert-v0); the file itself says nothing about it.
+MEDIUM_EXPERT_SPLIT = 1_000_000
+DEFAULT_POLICY_NOISE = 0.1  # see docs/datasets.md, "Rollout noise"
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="Sources: d4rl:PATH, d4rl-v0:NAME, minari:ID, npz:PATH, "
+                                       "random:ENV_ID, policy:PATH (docs/datasets.md)")
+    p.add_argument("--expert", type=str, default=None, help="the expert source SRC")
+    p.add_argument("--non-expert", type=str, default=None, help="the non-expert source SRC")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--setting", type=str.upper, choices=sorted(SETTINGS), default=None,
+                      help="ER1/3/5/7 expert-random, EC1/3/5/7 expert-cloned, EM expert-medium")
+    mode.add_argument("--ratio", type=Fraction, default=None,
+                      help="fraction of the expert's transitions to replace (0..1; 0: convert one source)")
+    p.add_argument("--paper", nargs=2, metavar=("TASK", "SETTING"), default=None,
+                   help="the paper's exact recipe, e.g. --paper walker2d ER3, --paper door EC5, --paper hopper EM")
+    p.add_argument("--local", action=argparse.BooleanOptionalAction, default=False,
+                   help="with --paper: bundled policies (experts/) and random: rollouts instead of D4RL files")
+    p.add_argument("--out", type=str, required=True, help="output .npz file")
+    p.add_argument("--force", action=argparse.BooleanOptionalAction, default=False,
+                   help="overwrite --out if it exists")
+    p.add_argument("--seed", type=int, default=0, help="seed of random:/policy: rollouts (default %(default)s)")
+    p.add_argument("--env-id", type=str, default=None, help="gymnasium id for evaluation (default: from the task)")
+    p.add_argument("--task", type=str, default=None, choices=sorted(TASKS),
+                   help="task (default: inferred from the source names)")
+    p.add_argument("--size", type=int, default=1_000_000,
+                   help="N for a generated (random:/policy:) expert source (default %(default)s)")
+    p.add_argument("--non-expert-size", type=int, default=None,
+                   help="transitions rolled out for a generated non-expert source (default: as many as needed)")
+    p.add_argument("--policy-noise", type=float, default=DEFAULT_POLICY_NOISE,
+                   help="std of the Gaussian action noise of policy: rollouts, as a fraction of max_action "
+                        "(default %(default)s)")
+    p.add_argument("--non-expert-part", type=str, choices=("first", "last"), default=None,
+                   help="take the first or last n non-expert transitions (default: last for cloned data)")
+    p.add_argument("--medium-expert-split", type=int, default=MEDIUM_EXPERT_SPLIT,
+                   help="row where the two halves of a D4RL medium-expert file meet (default %(default)s)")
+    p.add_argument("--d4rl-mirror", type=str, default=os.environ.get("D4RL_MIRROR"),
+                   help=f"base URL replacing {D4RL_URL} for d4rl-v0: downloads (env D4RL_MIRROR)")
+    p.add_argument("--experts-dir", type=str, default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "experts"),
+                   help="folder of the bundled policies used by --local")
+    return p.parse_args(argv)
+
+
+class UserError(Exception):
+    """Bad input: main() prints `error: <message>` as one line and exits with 2."""
+
+
+class Source(NamedTuple):
+    data: dict  # arrays of the format; "is_expert" only where the source itself labels its data
+    info: dict  # metadata entry: role, spec, sha256, ...
+    env_id: str = None
+    task: str = None
+    ref: tuple = None  # (ref_min_score, ref_max_score) from the source's own metadata
+
+
+# ---------------------------------------------------------------------------------------------------
+# Helpers
+
+
+def infer_task(*names):
+    """The task named in any of `names` (file names, dataset ids, env ids), else None."""
+    for name in names:
+        for token in re.split(r"[^a-z0-9]+", str(name or "").lower()):
+            token = token.removeprefix("adroithand")
+            token = TASK_ALIASES.get(token, token)
+            if token in TASKS:
+                return token
+    return None
+
+
+def source_kind(spec):
+    """What a source holds, from its name: medium-expert, expert, medium, random, cloned, human, policy."""
+    if spec.startswith("random:"):
+        return "random"
+    name = os.path.basename(spec.partition(":")[2] or spec).lower().replace("-", "_")
+    for kind, words in (("medium-expert", ("medium_expert",)), ("cloned", ("cloned", "bc_combined")),
+                        ("expert", ("expert",)), ("medium", ("medium",)), ("random", ("random",)),
+                        ("human", ("human",))):
+        if any(w in name for w in words):
+            return kind
+    return "policy" if spec.startswith("policy:") else "custom"
+
+
+def one_line(exc):
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def sha256(path):
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def n_rows(data):
+    return len(data["rewards"])
+
+
+class Progress:
+    """Prints `label: 30% (n/total ...)` to stderr at every 10 % of `total`."""
+
+    def __init__(self, label, total, unit=""):
+        self.label, self.total, self.unit, self.shown, self.t0 = label, total, unit, 0, time.time()
+
+    def __call__(self, done):
+        tenth = done * 10 // self.total if self.total else 0
+        if tenth > self.shown:
+            self.shown = tenth
+            print(f"{self.label}: {tenth * 10}% ({done:,}/{self.total:,}{self.unit}, "
+                  f"{time.time() - self.t0:.0f} s)", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Sources
+
+
+def qlearning_transitions(observations, actions, rewards, terminals, timeouts=None,
+                          next_observations=None, max_episode_steps=None):
+    """D4RL's `qlearning_dataset` rule (REFERENCE.md), which gives the paper's sizes (Tables 3-4):
+    for i in 0..N-2 the transition is (obs[i], a[i], r[i], obs[i+1]), and rows where the episode hit
+    its time limit are skipped: `timeouts[i]`, or, for files without `timeouts`, D4RL's step counter
+    reaching `max_episode_steps - 1`. As in D4RL the counter restarts at 0 on a terminal row and that
+    row still counts one step. Where the file has `next_observations` they are used (as current D4RL
+    does); the counts are the same. Output `timeouts[k]` is True where the trajectory stops after
+    transition k without termination (the next kept row is not i+1, or k is the last one)."""
+    n = len(rewards)
+    if n < 2:
+        raise UserError(f"a D4RL file needs at least 2 rows, this one has {n}; check the file")
+    terminals = np.asarray(terminals).reshape(-1).astype(bool)
+    if timeouts is not None:
+        keep = ~np.asarray(timeouts).reshape(-1).astype(bool)[: n - 1]
+    else:
+        if not max_episode_steps:
+            raise UserError("the file has no 'timeouts' and the episode limit is unknown; pass --task")
+        keep = np.ones(n - 1, dtype=bool)
+        step, term = 0, terminals.tolist()
+        for i in range(n - 1):
+            if step == max_episode_steps - 1:
+                keep[i], step = False, 0
+                continue
+            if term[i]:
+                step = 0
+            step += 1
+    idx = np.flatnonzero(keep)
+    nxt = next_observations[idx] if next_observations is not None else observations[idx + 1]
+    done = terminals[idx]
+    stops = np.append(idx[1:] != idx[:-1] + 1, True) if len(idx) else np.zeros(0, bool)
+    return {"observations": np.asarray(observations[idx], np.float32),
+            "actions": np.asarray(actions[idx], np.float32),
+            "rewards": np.asarray(np.asarray(rewards).reshape(-1)[idx], np.float32),
+            "next_observations": np.asarray(nxt, np.float32),
+            "terminals": done, "timeouts": stops & ~done}
+
+
+def read_d4rl(path, task=None, medium_expert_split=MEDIUM_EXPERT_SPLIT):
+    """A D4RL HDF5 file (v0, v1 or v2), read with h5py only: observations, actions, rewards, terminals
+    and, where present, timeouts and next_observations. Nothing else is read (v1/v2 scalar metadata/*
+    keys and infos/* are skipped); float64 arrays become float32.
+
+    A medium-expert file (by name) is split at row `medium_expert_split` into its two source files,
+    each converted on its own (so the row where they meet, whose next observation belongs to the other
+    file, is dropped like any file's last row); the half with the higher mean reward is labelled
+    expert and comes first. D4RL stores no such label: this is our rule (docs/datasets.md)."""
+    import h5py
+
+    if not os.path.isfile(path):
+        raise UserError(f"no such file: {path}; check the path, or use d4rl-v0:NAME to download the paper's files")
+    try:
+        with h5py.File(path, "r") as f:
+            missing = [k for k in ("observations", "actions", "rewards", "terminals")
+                       if not isinstance(f.get(k), h5py.Dataset)]
+            if missing:
+                raise UserError(f"{path} has no {', '.join(repr(k) for k in missing)}; "
+                                "a D4RL file needs observations, actions, rewards and terminals")
+            raw = {k: f[k][()] for k in ("observations", "actions", "rewards", "terminals",
+                                         "timeouts", "next_observations")
+                   if isinstance(f.get(k), h5py.Dataset)}
+    except (OSError, ValueError, TypeError) as e:
+        raise UserError(f"cannot read {path} as a D4RL HDF5 file ({one_line(e)}); download it again")
+    n = len(raw["rewards"])
+    obs, act = raw["observations"], raw["actions"]
+    for k, v in raw.items():
+        ok = v.ndim == 2 if k in ("observations", "actions", "next_observations") else v.size == n
+        if not ok or len(v) != n or (k == "next_observations" and v.shape != obs.shape):
+            raise UserError(f"{path}: '{k}' has shape {v.shape}, expected {n} rows like 'rewards'; check the file")
+    if not (np.issubdtype(obs.dtype, np.number) and np.issubdtype(act.dtype, np.number)):
+        raise UserError(f"{path}: observations/actions are not numeric; check the file")
+    task = task or infer_task(os.path.basename(path))
+    limit = TASKS[task].limit if task else None
+
+    def convert(rows):
+        return qlearning_transitions(*(raw[k][rows] for k in ("observations", "actions", "rewards", "terminals")),
+                                     timeouts=raw["timeouts"][rows] if "timeouts" in raw else None,
+                                     next_observations=raw["next_observations"][rows]
+                                     if "next_observations" in raw else None,
+                                     max_episode_steps=limit)
+
+    info = {"path": os.path.abspath(path), "rows": n}
+    if source_kind(os.path.basename(path)) != "medium-expert":
+        return convert(slice(None)), info
+    s = medium_expert_split
+    if not 0 < s < n - 1:
+        raise UserError(f"{path} has {n:,} rows, cannot split a medium-expert file at row {s:,}; "
+                        "pass --medium-expert-split ROWS")
+    halves = [(slice(0, s), float(np.mean(raw["rewards"][:s]))), (slice(s, n), float(np.mean(raw["rewards"][s:])))]
+    (e_rows, _), (m_rows, _) = sorted(halves, key=lambda h: -h[1])
+    expert, medium = convert(e_rows), convert(m_rows)
+    data = mix_concat(expert, medium)
+    info.update(is_expert_rule=f"rows {e_rows.start:,}..{e_rows.stop - 1:,} (higher mean reward) are expert; "
+                               f"split at row {s:,}")
+    return data, info
+
+
+def d4rl_v0_file(name, mirror=None):
+    """The local path of one of the paper's D4RL v0 files, downloaded once into $D4RL_DATASET_DIR
+    (default ~/.d4rl/datasets, D4RL's own cache) from D4RL's server or `mirror` (same layout)."""
+    key = name.lower().removesuffix("-v0").replace("-", "_")
+    if key not in D4RL_V0:
+        raise UserError(f"unknown D4RL v0 dataset '{name}'; known: {', '.join(sorted(D4RL_V0))}")
+    folder = os.path.expanduser(os.environ.get("D4RL_DATASET_DIR", os.path.join("~", ".d4rl", "datasets")))
+    path = os.path.join(folder, os.path.basename(D4RL_V0[key]))
+    if os.path.isfile(path):
+        return path
+    url = (mirror or D4RL_URL).rstrip("/") + "/" + D4RL_V0[key]
+    hint = (f"download {url} by hand to {path} (or anywhere, then pass d4rl:PATH), "
+            "or point --d4rl-mirror / D4RL_MIRROR at a copy")
+    tmp = None
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+        with os.fdopen(fd, "wb") as out, urllib.request.urlopen(url, timeout=60) as resp:
+            total = int(resp.headers.get("Content-Length") or 0)
+            progress, done = Progress(f"downloading {url}", total, " bytes"), 0
+            while chunk := resp.read(1 << 20):
+                out.write(chunk)
+                done += len(chunk)
+                progress(done)
+        if total and done != total:
+            raise OSError(f"got {done:,} of {total:,} bytes")
+        with open(tmp, "rb") as f:
+            if f.read(8) != b"\x89HDF\r\n\x1a\n":
+                raise OSError("the answer is not an HDF5 file")
+        os.replace(tmp, path)
+    except (OSError, ValueError) as e:  # URLError and HTTPError are OSErrors
+        raise UserError(f"could not download {url} ({one_line(e)}); {hint}")
+    finally:
+        if tmp and os.path.exists(tmp):
+            os.remove(tmp)
+    return path
+
+
+def read_minari(dataset_id):
+    """A Minari dataset (optional dependency): episodes -> transitions via obs[:-1] / obs[1:],
+    terminals from terminations, timeouts from truncations (and at each episode's end)."""
+    try:
+        import minari
+    except ImportError:
+        raise UserError("minari is not installed; pip install 'minari[hdf5,hf]==0.5.4' pillow")
+    try:
+        ds = minari.load_dataset(dataset_id, download=True)
+        parts = []
+        for ep in ds.iterate_episodes():
+            if not isinstance(ep.observations, np.ndarray) or not isinstance(ep.actions, np.ndarray):
+                raise UserError(f"minari:{dataset_id} has dict or tuple observations/actions; "
+                                "only flat Box spaces fit this format")
+            parts.append(closed({"observations": ep.observations[:-1], "actions": ep.actions,
+                                 "rewards": ep.rewards, "next_observations": ep.observations[1:],
+                                 "terminals": np.asarray(ep.terminations, bool),
+                                 "timeouts": np.asarray(ep.truncations, bool) & ~np.asarray(ep.terminations, bool)}))
+        meta = dict(ds.storage.metadata)
+    except UserError:
+        raise
+    except Exception as e:  # minari raises many kinds (FileNotFoundError, ValueError, hub errors)
+        raise UserError(f"cannot load minari:{dataset_id} ({one_line(e)}); check the id "
+                        "(e.g. mujoco/walker2d/expert-v0) and that downloads need minari[hf]")
+    if not parts:
+        raise UserError(f"minari:{dataset_id} holds no episodes; use another dataset")
+    env_id = None
+    for key in ("eval_env_spec", "env_spec"):
+        try:
+            env_id = json.loads(meta[key])["id"]
+            break
+        except (KeyError, TypeError, ValueError):
+            continue
+    ref = None
+    if meta.get("ref_min_score") is not None and meta.get("ref_max_score") is not None:
+        ref = (float(meta["ref_min_score"]), float(meta["ref_max_score"]))
+    info = {"minari_version": str(meta.get("minari_version")), "episodes": len(parts)}
+    return concat(parts), info, env_id, ref
+
+
+def read_npz(path):
+    """A file in this format, e.g. one written earlier or by a user from their own data."""
+    if not os.path.isfile(path):
+        raise UserError(f"no such file: {path}; check the path")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile.BadZipFile, ValueError (object arrays), OSError
+        raise UserError(f"cannot read {path} as .npz ({one_line(e)}); write it with np.savez_compressed, "
+                        "no object arrays")
+    try:
+        meta = json.loads(str(arrays.pop("metadata")))
+        if not isinstance(meta, dict):
+            raise ValueError("not a JSON object")
+    except (KeyError, ValueError) as e:
+        raise UserError(f"{path} has no readable 'metadata' ({one_line(e)}); add a 0-d JSON string array "
+                        "np.array(json.dumps(meta)) (docs/datasets.md)")
+    if meta.get("format") != FORMAT:
+        raise UserError(f"{path}: metadata format is {meta.get('format')!r}, not {FORMAT!r}; see docs/datasets.md")
+    data = check_dataset(arrays, path)
+    ref = (meta["ref_min_score"], meta["ref_max_score"]) if meta.get("ref_max_score") is not None else None
+    return data, {"path": os.path.abspath(path), "setting": meta.get("setting")}, meta.get("env_id"), ref
+
+
+def make_env(env_id):
+    """gymnasium.make, with gymnasium-robotics registered on demand for the Adroit envs."""
+    import gymnasium as gym
+    try:
+        if env_id.startswith("AdroitHand") and env_id not in gym.envs.registry:
+            import gymnasium_robotics
+            gym.register_envs(gymnasium_robotics)
+        return gym.make(env_id)
+    except ImportError:
+        raise UserError(f"env {env_id} needs gymnasium-robotics; pip install 'gymnasium-robotics<=1.4.2'")
+    except Exception as e:  # gymnasium.error.NameNotFound and friends
+        raise UserError(f"unknown env {env_id!r} ({one_line(e)}); use a gymnasium id such as Walker2d-v5")
+
+
+def load_policy(path):
+    """A policy-v1 file (torch.load weights_only): returns (header, act) with act(obs) the
+    deterministic action max_action * tanh(net((obs - obs_mean) / obs_std)[:act_dim])."""
+    import torch
+    import torch.nn as nn
+
+    if not os.path.isfile(path):
+        raise UserError(f"no such policy file: {path}; check the path")
+    try:
+        p = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # pickle errors, RuntimeError, zipfile errors
+        raise UserError(f"cannot read {path} as a policy.pt file ({one_line(e)}); write it with "
+                        "experts/train_expert.py or a trainer")
+    if not isinstance(p, dict) or p.get("format") != "policy-v1":
+        fmt = p.get("format") if isinstance(p, dict) else type(p).__name__
+        raise UserError(f"{path} is not a policy-v1 file (format {fmt!r}); write it with "
+                        "experts/train_expert.py or a trainer")
+    try:
+        obs_dim, act_dim, hidden = int(p["obs_dim"]), int(p["act_dim"]), [int(h) for h in p["hidden"]]
+        out = {"tanh": act_dim, "tanh_gaussian": 2 * act_dim}[p["output"]]
+        sizes, layers = [obs_dim, *hidden, out], []
+        for a, b in zip(sizes[:-1], sizes[1:]):
+            layers += [nn.Linear(a, b), nn.ReLU()]
+        net = nn.Sequential(*layers[:-1])
+        net.load_state_dict(p["actor"])
+        mean = np.asarray(p["obs_mean"], np.float32).reshape(obs_dim)
+        std = np.asarray(p["obs_std"], np.float32).reshape(obs_dim)
+        header = {"env_id": str(p["env_id"]), "obs_dim": obs_dim, "act_dim": act_dim,
+                  "max_action": float(p["max_action"]), "algo": str(p.get("algo")), "output": p["output"]}
+    except (KeyError, ValueError, TypeError, RuntimeError) as e:
+        raise UserError(f"{path} is a broken policy-v1 file ({one_line(e)}); write it again")
+    # One rollout step = one env step + this small numpy forward (a torch call per step costs ~5x more).
+    weights = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy())
+               for m in net if isinstance(m, nn.Linear)]
+
+    def act(obs):
+        h = (np.asarray(obs, np.float32) - mean) / std
+        for j, (w, b) in enumerate(weights):
+            h = w @ h + b
+            if j < len(weights) - 1:
+                h = np.maximum(h, 0)
+        return header["max_action"] * np.tanh(h[:act_dim])
+
+    return header, act
+
+
+def rollout(env_id, size, seed, policy=None, noise=0.0, max_action=1.0, label="rollout"):
+    """`size` transitions in the gymnasium env: uniform random actions, or `policy(obs)` plus Gaussian
+    noise of std noise * max_action, clipped to the action box. Episodes end on termination or
+    truncation (terminals = terminated; timeouts = truncated, and the final cut)."""
+    env = make_env(env_id)
+    low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    d = {"observations": np.zeros((size, obs_dim), np.float32), "actions": np.zeros((size, act_dim), np.float32),
+         "rewards": np.zeros(size, np.float32), "next_observations": np.zeros((size, obs_dim), np.float32),
+         "terminals": np.zeros(size, bool), "timeouts": np.zeros(size, bool)}
+    rng = np.random.default_rng(seed)
+    progress, episodes, term, trunc = Progress(label, size, " transitions"), 0, True, False
+    try:
+        obs, _ = env.reset(seed=seed)
+        for i in range(size):
+            if policy is None:
+                a = rng.uniform(low, high).astype(np.float32)
+            else:
+                a = np.asarray(policy(obs), np.float32)
+                if noise > 0:
+                    a = a + rng.normal(0.0, noise * max_action, act_dim).astype(np.float32)
+                a = np.clip(a, low, high)
+            nxt, r, term, trunc, _ = env.step(a)
+            d["observations"][i], d["actions"][i], d["rewards"][i], d["next_observations"][i] = obs, a, r, nxt
+            d["terminals"][i], d["timeouts"][i] = term, trunc and not term
+            if term or trunc:
+                obs, _ = env.reset()
+                episodes += 1
+            else:
+                obs = nxt
+            if i % 1000 == 999:
+                progress(i + 1)
+        progress(size)
+    finally:
+        env.close()
+    if not (term or trunc):
+        episodes += 1  # the last, cut episode
+    return closed(d), {"episodes": episodes}
+
+
+def load_source(spec, role="expert", *, size=1_000_000, seed=0, task=None, policy_noise=DEFAULT_POLICY_NOISE,
+                d4rl_mirror=None, medium_expert_split=MEDIUM_EXPERT_SPLIT):
+    """One source SRC = `d4rl:PATH`, `d4rl-v0:NAME`, `minari:ID`, `npz:PATH`, `random:ENV_ID` or
+    `policy:PATH`, as a Source (arrays of the format + its metadata entry)."""
+    scheme, sep, rest = spec.partition(":")
+    if not sep or not rest:
+        raise UserError(f"bad source {spec!r}; use d4rl:PATH, d4rl-v0:NAME, minari:ID, npz:PATH, "
+                        "random:ENV_ID or policy:PATH")
+    info, env_id, ref, file = {"role": role, "spec": spec}, None, None, None
+    if scheme in ("d4rl", "d4rl-v0"):
+        file = rest if scheme == "d4rl" else d4rl_v0_file(rest, d4rl_mirror)
+        task = task or infer_task(os.path.basename(file), rest)
+        data, extra = read_d4rl(file, task, medium_expert_split)
+    elif scheme == "minari":
+        data, extra, env_id, ref = read_minari(rest)
+    elif scheme == "npz":
+        file = rest
+        data, extra, env_id, ref = read_npz(rest)
+    elif scheme == "random":
+        env_id = rest
+        data, extra = rollout(rest, size, seed, label=f"{role} {spec}")
+        extra.update(seed=seed)
+    elif scheme == "policy":
+        file = rest
+        header, act = load_policy(rest)
+        env_id = header.pop("env_id")
+        data, extra = rollout(env_id, size, seed, act, policy_noise, header["max_action"], f"{role} {spec}")
+        if data["observations"].shape[1] != header["obs_dim"] or data["actions"].shape[1] != header["act_dim"]:
+            raise UserError(f"{rest} is for obs/act dims {header['obs_dim']}/{header['act_dim']} but "
+                            f"{env_id} has {data['observations'].shape[1]}/{data['actions'].shape[1]}; "
+                            "use the policy of this env")
+        extra.update(header, env_id=env_id, seed=seed, policy_noise=policy_noise)
+    else:
+        raise UserError(f"unknown source type {scheme!r} in {spec!r}; use d4rl, d4rl-v0, minari, npz, random or policy")
+    if file is not None:
+        info["sha256"] = sha256(file)
+    info.update(extra, available=n_rows(data))
+    data = check_dataset(data, spec, labels="is_expert" in data)
+    return Source(data, info, env_id, task or infer_task(env_id, os.path.basename(rest)), ref)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Mixing
+
+
+def split_counts(total, ratio):
+    """(n_expert, n_non_expert) with n_non_expert = floor(ratio * total), computed exactly: the paper's
+    counts (Tables 3-4) come out, e.g. hopper 999,034 at 0.3 -> 299,710. A float ratio is read by its
+    decimal repr (0.3 -> 3/10), so floor(0.29 * 100) is 29, not float's 28."""
+    r = ratio if isinstance(ratio, Fraction) else Fraction(str(ratio))
+    if not 0 <= r <= 1:
+        raise UserError(f"ratio {float(r):g} is outside [0, 1]; pass a fraction such as 0.3")
+    n = math.floor(r * total)
+    return total - n, n
+
+
+def take(data, rows):
+    return {k: v[rows] for k, v in data.items()}
+
+
+def closed(data):
+    """The arrays with the last transition marked as a trajectory end (a cut) unless it is terminal."""
+    data = dict(data, timeouts=np.array(data["timeouts"], bool))
+    if len(data["timeouts"]):
+        data["timeouts"][-1] = not data["terminals"][-1]
+    return data
+
+
+def concat(parts):
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def labelled(data, expert):
+    return dict(data, is_expert=np.full(n_rows(data), expert, bool))
+
+
+def mix_replace(expert, non_expert, ratio, part="first", total=None):
+    """Replace mode (ER, EC; Appendix A): N = expert size, n = floor(ratio N); keep the expert's first
+    N - n transitions and append the non-expert's first n (random, as in the paper) or last n (cloned,
+    as the authors' code does). The last kept expert transition is marked as a cut. `total` gives N
+    where the expert holds only the N - n transitions kept (a rollout need not make the rest)."""
+    n_exp, n_non = split_counts(n_rows(expert) if total is None else total, ratio)
+    if n_rows(expert) < n_exp:
+        raise UserError(f"the expert source has {n_rows(expert):,} transitions, {n_exp:,} are needed; "
+                        "use a larger expert source")
+    have = 0 if non_expert is None else n_rows(non_expert)
+    if have < n_non:
+        raise UserError(f"the non-expert source has {have:,} transitions, {n_non:,} are needed; "
+                        "use a larger non-expert source or a smaller ratio")
+    rows = slice(have - n_non, have) if part == "last" else slice(0, n_non)
+    parts = [labelled(closed(take(expert, slice(0, n_exp))), True)]
+    if n_non:
+        parts.append(labelled(closed(take(non_expert, rows)), False))
+    return concat(parts)
+
+
+def mix_concat(expert, non_expert):
+    """Concat mode (EM): all expert transitions, then all non-expert (medium) ones."""
+    return concat([labelled(closed(expert), True), labelled(closed(non_expert), False)])
+
+
+# ---------------------------------------------------------------------------------------------------
+# The format
+
+
+def check_dataset(arrays, where, labels=True):
+    """The arrays of the format with their dtypes (float32, bool); shapes and values checked.
+    `labels=False`: a source's arrays, which need no is_expert."""
+    keys = FLOAT_KEYS + (BOOL_KEYS if labels else BOOL_KEYS[:2])
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise UserError(f"{where} has no {', '.join(missing)}; see docs/datasets.md for the format")
+    n = len(arrays["rewards"])
+    data = {k: np.asarray(arrays[k], np.float32 if k in FLOAT_KEYS else bool) for k in keys}
+    for k, v in data.items():
+        want = 2 if k in ("observations", "actions", "next_observations") else 1
+        if v.ndim != want or len(v) != n:
+            raise UserError(f"{where}: '{k}' has shape {v.shape}; expected {n} rows, {want}-D (docs/datasets.md)")
+    if data["observations"].shape != data["next_observations"].shape:
+        raise UserError(f"{where}: observations and next_observations differ in shape; fix the data")
+    for k in FLOAT_KEYS:
+        if not np.all(np.isfinite(data[k])):
+            raise UserError(f"{where}: '{k}' holds non-finite values (NaN or inf); clean the data first")
+    return data
+
+
+def write_dataset(path, data, meta):
+    """np.savez_compressed to a temp file in the same folder, then os.replace: no half-written file
+    remains, also on an error or KeyboardInterrupt."""
+    data = check_dataset(data, path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **data, metadata=np.array(json.dumps(meta)))
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def stats_table(rows, non_expert_name="Non-expert"):
+    """The paper's Tables 3-4 layout: task, setting, total / expert / non-expert transitions, averaged reward."""
+    head = ["Task", "Setting", "Total transition", "Expert transition", f"{non_expert_name} transition",
+            "Averaged reward"]
+    body = [[r["task"], r["setting"], f"{r['total']:,}", f"{r['expert']:,}", f"{r['non_expert']:,}",
+             f"{r['average_reward']:.2f}"] for r in rows]
+    width = [max(len(x) for x in col) for col in zip(head, *body)]
+    return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, width)).rstrip() for line in [head, *body])
+
+
+# ---------------------------------------------------------------------------------------------------
+# main
+
+
+def recipe(args):
+    """(expert spec, non-expert spec, mode, ratio, part, setting name, task) from the flags."""
+    if args.paper:
+        if args.expert or args.non_expert or args.setting or args.ratio is not None:
+            raise UserError("--paper sets the sources and the setting; drop --expert/--non-expert/--setting/--ratio")
+        task, code = args.paper[0].lower(), args.paper[1].upper()
+        task = TASK_ALIASES.get(task, task)
+        ok = task in MUJOCO and (code.startswith("ER") or code == "EM") or task in ADROIT and code.startswith("EC")
+        if task not in TASKS or code not in SETTINGS or not ok:
+            raise UserError(f"the paper has no setting {args.paper[0]} {args.paper[1]}; use hopper/walker2d/"
+                            "halfcheetah with ER1/ER3/ER5/ER7/EM or door/hammer/pen/relocate with EC1/EC3/EC5/EC7")
+        kind, ratio, part = SETTINGS[code]
+        if args.local:
+            if task not in MUJOCO:
+                raise UserError(f"--local has bundled policies for {', '.join(MUJOCO)} only; use --paper {task} {code}")
+            expert = local_policy(args.experts_dir, task, "expert")
+            other = local_policy(args.experts_dir, task, "medium") if code == "EM" else f"random:{TASKS[task].env_id}"
+        elif code == "EM":  # Appendix A: the D4RL medium-expert file is the EM dataset
+            expert, other = f"d4rl-v0:{task}_medium_expert", None
+        else:
+            expert, other = f"d4rl-v0:{task}_expert", f"d4rl-v0:{task}_{kind}"
+    else:
+        if args.local:
+            raise UserError("--local goes with --paper TASK SETTING; add --paper")
+        if not args.expert:
+            raise UserError("no source given; pass --expert SRC (and --non-expert SRC), or --paper TASK SETTING")
+        if args.setting is None and args.ratio is None:
+            raise UserError("no setting given; pass --setting (ER3, EC5, EM, ...) or --ratio R")
+        expert, other, task = args.expert, args.non_expert, args.task
+        if args.setting:
+            kind, ratio, part = SETTINGS[args.setting]
+        else:
+            ratio, kind, part = args.ratio, source_kind(other) if other else None, None
+            if not 0 <= ratio <= 1:
+                raise UserError(f"ratio {float(ratio):g} is outside [0, 1]; pass a fraction such as 0.3")
+        if ratio and not other:
+            raise UserError("a ratio above 0 needs a second source; pass --non-expert SRC")
+        if args.setting == "EM" and not other and source_kind(expert) != "medium-expert" \
+                and not expert.startswith("npz:"):
+            raise UserError("EM needs expert and medium data; pass --non-expert SRC (the medium data) "
+                            "or a D4RL medium-expert file as --expert")
+    task = args.task or task
+    if ratio is None:
+        return expert, other, "concat", None, None, "expert-medium", task
+    if ratio == 0:
+        return expert, None, "replace", ratio, None, source_kind(expert), task
+    part = args.non_expert_part or part or ("last" if kind == "cloned" else "first")
+    pct = ratio * 100
+    pct = int(pct) if pct.denominator == 1 else float(pct)
+    return expert, other, "replace", ratio, part, f"expert-{kind}-{pct:g}", task
+
+
+def local_policy(folder, task, level):
+    path = os.path.join(folder, f"{task}_{level}.pt")
+    if not os.path.isfile(path):
+        env_id = TASKS[task].env_id
+        raise UserError(f"the bundled policy {path} is not there yet; train it with `python experts/train_expert.py "
+                        f"--env-id {env_id} --seed 1` then `python experts/train_expert.py --pick-{level} "
+                        f"runs/expert-{env_id}-s1 --out {path}`, or pass --expert policy:PATH")
+    return f"policy:{path}"
+
+
+def build(args):
+    """Load the sources, mix them and return (arrays, metadata)."""
+    expert_spec, other_spec, mode, ratio, part, setting, task = recipe(args)
+    opts = dict(seed=args.seed, task=task, policy_noise=args.policy_noise, d4rl_mirror=args.d4rl_mirror,
+                medium_expert_split=args.medium_expert_split)
+    # A generated expert (random:/policy:) has N = --size; only the N - n kept are rolled out.
+    generated = expert_spec.split(":")[0] in ("random", "policy")
+    n_total = args.size if generated and mode == "replace" else None
+    size = split_counts(n_total, ratio)[0] if n_total else args.size
+    expert = load_source(expert_spec, "expert", size=size, **opts)
+    task = task or expert.task
+    env_id = args.env_id or expert.env_id or (TASKS[task].env_id if task else None)
+    if env_id is None:
+        raise UserError(f"cannot tell the task of {expert_spec}; pass --task or --env-id")
+    task = task or infer_task(env_id)
+    if args.env_id and args.env_id not in {t.env_id for t in TASKS.values()}:
+        make_env(args.env_id).close()  # an unknown id fails here, with its one-line error
+    ref = expert.ref or ((TASKS[task].ref_min, TASKS[task].ref_max) if task else None)
+    if ref is None:
+        raise UserError(f"no D4RL reference scores for {env_id}; pass --task (one of {', '.join(TASKS)})")
+
+    sources, other, n_other = [expert], None, 0
+    if mode == "replace" and other_spec:
+        n_other = split_counts(n_total or n_rows(expert.data), ratio)[1]
+    if other_spec and (mode == "concat" or n_other):
+        size = args.non_expert_size or (n_other if mode == "replace" else args.size)
+        other = load_source(other_spec, "non-expert", size=size, **dict(opts, seed=args.seed + 1))
+        sources.append(other)
+
+    # Same dims across sources, and the task's own dims where the env is the task's.
+    def dims(d):
+        return d["observations"].shape[1], d["actions"].shape[1]
+    if task and env_id == TASKS[task].env_id:
+        want, whose = (TASKS[task].obs_dim, TASKS[task].act_dim), f"{task} ({env_id})"
+    else:
+        want, whose = dims(expert.data), f"the expert source {expert.info['spec']}"
+    for s in sources:
+        if dims(s.data) != want:
+            raise UserError(f"{s.info['spec']} has obs/act dims {'/'.join(map(str, dims(s.data)))} but "
+                            f"{whose} has {want[0]}/{want[1]}; use sources of the same task")
+
+    if mode == "concat":
+        data = mix_concat(expert.data, other.data) if other else expert.data
+        if "is_expert" not in data:
+            raise UserError(f"{expert_spec} carries no expert labels; pass --non-expert SRC for EM")
+    elif other is None and "is_expert" in expert.data and ratio == 0:
+        data = expert.data  # one source that labels its own data (npz, D4RL medium-expert file)
+    else:
+        data = mix_replace(expert.data, other.data if other else None, ratio, part, n_total)
+
+    # Actions within the env's bounds ([-1, 1] for all seven tasks). D4RL data may overshoot; the
+    # simulator clips controls anyway, so we clip too and count it (a deviation from D4RL, which does not).
+    if env_id in {t.env_id for t in TASKS.values()}:
+        low, high = -1.0, 1.0
+    else:
+        env = make_env(env_id)
+        low, high = env.action_space.low, env.action_space.high
+        env.close()
+    clipped = int(np.sum((data["actions"] < low) | (data["actions"] > high)))
+    if clipped:
+        print(f"warning: clipped {clipped:,} action entries to the action bounds of {env_id}", file=sys.stderr)
+        data["actions"] = np.clip(data["actions"], low, high).astype(np.float32)
+
+    if not n_rows(data):
+        raise UserError("the dataset would hold no transitions; check the sources and the ratio")
+    n_exp = int(data["is_expert"].sum())
+    used = {"expert": n_exp, "non-expert": n_rows(data) - n_exp}
+    for s in sources:
+        s.info["transitions"] = used[s.info["role"]] if other else n_rows(data)
+    meta = {"format": FORMAT, "env_id": env_id, "task": task, "ref_min_score": float(ref[0]),
+            "ref_max_score": float(ref[1]), "setting": setting,
+            "ratio": float(ratio) if ratio is not None else used["non-expert"] / n_rows(data),
+            "counts": {"total": n_rows(data), "expert": n_exp, "non_expert": n_rows(data) - n_exp},
+            "average_reward": float(np.mean(data["rewards"], dtype=np.float64)),
+            "sources": [s.info for s in sources], "seed": args.seed, "non_expert_part": part,
+            "clipped_actions": clipped, "tool": "make_contaminated.py", "version": VERSION}
+    return data, meta
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    try:
+        for flag, value in (("--size", args.size), ("--non-expert-size", args.non_expert_size)):
+            if value is not None and value <= 0:
+                raise UserError(f"{flag} {value} is not a positive number of transitions; pass e.g. {flag} 1000000")
+        if not args.out.endswith(".npz"):
+            raise UserError(f"--out {args.out} is not a .npz path; give a name ending in .npz")
+        if os.path.isdir(args.out) or (os.path.exists(args.out) and not args.force):
+            raise UserError(f"{args.out} exists; pass --force to overwrite it or choose another --out")
+        data, meta = build(args)
+        write_dataset(args.out, data, meta)
+    except UserError as e:
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    kind = meta["setting"].split("-")[1] if meta["setting"].startswith("expert-") else "non-expert"
+    c = meta["counts"]
+    print(stats_table([{"task": meta["task"] or meta["env_id"], "setting": meta["setting"], "total": c["total"],
+                        "expert": c["expert"], "non_expert": c["non_expert"],
+                        "average_reward": meta["average_reward"]}], kind.capitalize()))
+    print(f"wrote {args.out} ({os.path.getsize(args.out) / 2**20:.1f} MiB; env {meta['env_id']}, "
+          f"D4RL ref scores {meta['ref_min_score']:g}..{meta['ref_max_score']:g})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
