@@ -200,7 +200,8 @@ def fmt_runs(cell):
     ups = sorted({r.updates for r in cell.runs})
     reach = fmt_steps(ups[0]) if len(ups) == 1 else f"{fmt_steps(ups[0])}–{fmt_steps(ups[-1])}"
     done = sum(r.done for r in cell.runs)
-    return f"{len(cell.seeds)} · {reach}" + ("" if done == len(cell.runs) else f" ({len(cell.runs) - done} unfinished)")
+    left = len(cell.runs) - done
+    return f"{len(cell.seeds)} · {reach}" + (f" ({left} unfinished)" if left else "")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -227,7 +228,7 @@ def _dataset_expert_score(path, ref_min, ref_max):
             rew, term, tout, exp = z["rewards"], z["terminals"], z["timeouts"], z["is_expert"]
     except Exception:
         return None
-    ends = [i for i in range(len(rew)) if term[i] or tout[i]]
+    ends = np.flatnonzero(term | tout).tolist()
     if not ends or ends[-1] != len(rew) - 1:
         ends.append(len(rew) - 1)
     episodes, start = [], 0
@@ -263,7 +264,8 @@ def expert_reference(task, runs, overrides):
             got = _dataset_expert_score(path, float(meta["ref_min_score"]), float(meta["ref_max_score"]))
             if got:
                 return got[0], f"the {got[1]} complete expert episodes of {R.cmd_path(path)}"
-    return None, "no expert score found (no expert policy file with eval_normalized, no dataset file); pass --expert-score TASK=SCORE"
+    return None, ("no expert score found (no expert policy file with eval_normalized, no dataset file); "
+                  "pass --expert-score TASK=SCORE")
 
 
 def verdicts(row, cells, expert):
@@ -285,7 +287,8 @@ def verdicts(row, cells, expert):
             frac = b.mean / b.peak
             parts.append(f"{bn} final {fmt_score(b)} vs. peak {b.peak:.1f} at update {fmt_steps(b.peak_step)}: "
                          f"final = {100 * frac:.0f} % of peak → "
-                         + ("**collapse** (final below 50 % of peak)" if frac < 0.5 else "no collapse (final ≥ 50 % of peak)"))
+                         + ("**collapse** (final below 50 % of peak)" if frac < 0.5 else
+                            "no collapse (final ≥ 50 % of peak)"))
         if p is None or p.mean is None:
             parts.append(f"{pn}: no evaluations")
         else:
@@ -294,10 +297,10 @@ def verdicts(row, cells, expert):
                 text += f"; expert score unknown ({expert[1]})"
             else:
                 d = p.mean - expert[0]
-                where = "within 10 points" if abs(d) <= 10 else ("more than 10 points above" if d > 0 else
-                                                                 "more than 10 points below")
+                where = "within 10 points of it" if abs(d) <= 10 else ("more than 10 points above it" if d > 0 else
+                                                                       "more than 10 points below it")
                 text += (f": {abs(d):.1f} points {'above' if d >= 0 else 'below'} the expert score {expert[0]:.1f} "
-                         f"({expert[1]}) → **{where}** of it")
+                         f"({expert[1]}) → **{where}**")
             if b is not None and b.mean is not None:
                 d = p.mean - b.mean
                 text += (f"; {d:.1f} points **above** {bn}" if d > 0 else
@@ -311,9 +314,9 @@ def verdicts(row, cells, expert):
 # Plots (matplotlib optional)
 # ----------------------------------------------------------------------------------------------
 def have_matplotlib():
+    import importlib
     try:
-        import matplotlib  # noqa: F401
-        return True
+        return importlib.import_module("matplotlib") is not None
     except ImportError:
         return False
 
@@ -353,7 +356,8 @@ def plot_all(rows, cells_by_row, experts, plot_dir, hist_row=None):
                 ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0)
             if experts[row][0] is not None:
                 ax.axhline(experts[row][0], color="k", linestyle=":", linewidth=1, label="expert score")
-            ax.set(xlabel="update", ylabel="normalised score", title=f"{row[0]} {row[1]}: mean over seeds, min–max shaded")
+            ax.set(xlabel="update", ylabel="normalised score",
+                   title=f"{row[0]} {row[1]}: mean over seeds, min–max shaded")
             ax.legend(fontsize=8)
             save(fig, f"curves_{key}.png", f"Learning curves, {row[0]} {row[1]}",
                  "normalised score per evaluation; line: mean over seeds, band: min–max over seeds")
@@ -370,7 +374,8 @@ def plot_all(rows, cells_by_row, experts, plot_dir, hist_row=None):
         families = [f for f in (_present(cells, ["td3bc", "td3bc_pp"]), _present(cells, ["bear_ql", "bear_pp"])) if f]
         metrics = [("diag/divergence_p75_nonexpert", "-", "non-expert states"),
                    ("diag/divergence_p75_expert", "--", "expert states")]
-        _draw_metrics(plt, families, cells, metrics, f"divergence_{key}.png", "divergence p75 of ‖π(s) − a‖²", save,
+        _draw_metrics(plt, families, cells, metrics, f"divergence_{key}.png", "divergence p75 of ‖π(s) − a‖²",
+                      save,
                       f"Divergence on expert vs non-expert states (Fig. 4), {row[0]} {row[1]}",
                       "75th percentile of ‖π(s) − a‖² on held-out transitions; mean over seeds; log scale")
 
@@ -401,7 +406,8 @@ def plot_all(rows, cells_by_row, experts, plot_dir, hist_row=None):
                     ax.fill_between(st, lo, hi, color=color, alpha=0.15, linewidth=0)
             ax.set(xlabel="update", ylabel="mean Q (seeds: min–max)")
             ax.legend(fontsize=8)
-        save(fig, f"qhist_{row[0]}-{row[1]}.png", f"Q values of expert vs non-expert actions (Fig. 6), {row[0]} {row[1]}",
+        save(fig, f"qhist_{row[0]}-{row[1]}.png",
+             f"Q values of expert vs non-expert actions (Fig. 6), {row[0]} {row[1]}",
              f"top: histograms at the final evaluation ({R.VARIANTS[pair[0]].name} without GP, "
              f"{R.VARIANTS[pair[1]].name} with GP); bottom: mean Q over training")
     return made
@@ -422,7 +428,8 @@ def _draw_metrics(plt, families, cells, metrics, name, ylabel, save, title, capt
                     drawn = True
         ax.set(xlabel="update", ylabel=ylabel)
         ax.set_yscale("log")
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     if drawn:
         fig.suptitle(title, fontsize=10)
         save(fig, name, title, caption)
@@ -483,7 +490,8 @@ def scale_lines(manifest, runs):
         data = (f"datasets {', '.join(built)} built with N = {sc.get('dataset_size'):,} expert-dataset transitions "
                 f"(make_contaminated.py --size; paper: ≈ 1M D4RL transitions)" if built else "prebuilt dataset files")
         out.append(f"- requested (study.json): {sc.get('updates'):,} updates per run (paper: 1,000,000), evaluation "
-                   f"every {sc.get('eval_every'):,} updates over {sc.get('eval_episodes')} episodes (paper: 5,000 / 10), "
+                   f"every {sc.get('eval_every'):,} updates over {sc.get('eval_episodes')} episodes "
+                   f"(paper: 5,000 / 10), "
                    f"checkpoints every {sc.get('save_every'):,}; {data}; "
                    f"seeds {' '.join(map(str, manifest.get('seeds', [])))} (paper: 5)")
     for k, label in keys:
@@ -504,16 +512,40 @@ def hardware_lines(manifest):
     hw = (manifest or {}).get("hardware")
     if not hw:
         return [f"- {DASH} (no study.json)"]
-    return [f"- CPU: {hw.get('cpu_model') or DASH}, {hw.get('cpu_cores') or DASH} cores; GPU: {hw.get('gpu') or 'none'}",
+    return [f"- CPU: {hw.get('cpu_model') or DASH}, {hw.get('cpu_cores') or DASH} cores; "
+            f"GPU: {hw.get('gpu') or 'none'}",
             f"- {hw.get('platform') or DASH}; Python {hw.get('python') or DASH}; torch {hw.get('torch') or DASH}",
             f"- {hw.get('jobs') or DASH} runs in parallel, {hw.get('threads_per_run') or DASH} torch thread each"]
+
+
+def timing_lines(manifest):
+    """Wall clock per finished run, by variant, from study.json (summed over the invocations that ran
+    it; a resumed run also counts the updates it redid since its last checkpoint)."""
+    by = {}
+    for r in (manifest or {}).get("runs", []):
+        if r.get("wall_s_total") and os.path.isfile(os.path.join(R.abs_path(r["run_dir"]), "policy.pt")):
+            by.setdefault(r["variant"], []).append(r)
+    out = []
+    for slug in (s for s in R.VARIANTS if s in by):
+        walls = [r["wall_s_total"] for r in by[slug]]
+        ups = []
+        for r in by[slug]:
+            cfg = read_json(os.path.join(R.abs_path(r["run_dir"]), "config.json")) or {}
+            if cfg.get("total_updates"):
+                ups.append(cfg["total_updates"] / r["wall_s_total"])
+        mean = sum(walls) / len(walls)
+        took = f"{mean:.0f} s" if mean < 120 else f"{mean / 60:.0f} min" if mean < 7200 else f"{mean / 3600:.1f} h"
+        out.append(f"- {R.VARIANTS[slug].name}: {len(walls)} finished run(s), {took} per run on average"
+                   + (f" ({sum(ups) / len(ups):.0f} updates/s, evaluations included)" if ups else ""))
+    return out or [f"- {DASH} (no finished run with a recorded wall clock)"]
 
 
 def command_lines(manifest, rows):
     if not manifest:
         return [f"{DASH} (no study.json: the commands are not known)"]
-    out = ["The whole study (run in the repository root; rerunning it resumes and skips finished runs):", "",
-           "```bash", manifest.get("command", DASH), "```", ""]
+    out = ["The whole study (rerunning it resumes unfinished runs and skips finished ones):", "",
+           "```bash", manifest.get("command", DASH), "```", "",
+           "Each row's commands, run in the repository root (`python` = the interpreter that ran the study):", ""]
     datasets = {(d["task"], d["setting"]): d for d in manifest.get("datasets", [])}
     runs = manifest.get("runs", [])
     for row in rows:
@@ -543,7 +575,8 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
 
     variants = [v["slug"] for v in (manifest or {}).get("variants", []) if v.get("slug") in R.VARIANTS]
     variants = [s for s in R.VARIANTS if s in set(variants) | {r.variant for r in runs}]
-    row_set = {(d["task"], d["setting"]) for d in (manifest or {}).get("datasets", [])} | {(r.task, r.setting) for r in runs}
+    row_set = {(d["task"], d["setting"]) for d in (manifest or {}).get("datasets", [])}
+    row_set |= {(r.task, r.setting) for r in runs}
     rows = sorted(row_set, key=lambda r: (task_key(r[0]), setting_key(r[1])))
     cells_by_row, experts = {}, {}
     for row in rows:
@@ -557,11 +590,12 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
           "Table 1 and Figures 3–6, on this study's datasets. Written by `python benchmarks/report.py "
           f"{R.cmd_path(study)} --final-evals {final_evals}` on {time.strftime('%Y-%m-%d %H:%M')}.", "",
           "## Scale", "", *scale_lines(manifest, runs),
-          f"- score: D4RL normalised score 100·(R − min)/(max − min); mean ± std over the final K = {final_evals} "
+          "- score: D4RL normalised score 100·(R − min)/(max − min); mean ± std over the final "
+          f"K = {final_evals} "
           "evaluations of every seed (all of a run's evaluations where it has fewer), pooled over the seeds; std = "
           "population std of those evaluation scores, each the mean over that evaluation's episodes (the paper pools "
           "the final 10 evaluations × 10 episodes × 5 seeds at 1M updates)", "",
-          "## Hardware", "", *hardware_lines(manifest), ""]
+          "## Hardware and timings", "", *hardware_lines(manifest), *timing_lines(manifest), ""]
     md += ["## Table 1: normalised score", "",
            table(["Task", "Setting", *names], [[t, s, *(fmt_score(cells_by_row[(t, s)].get(v)) for v in variants)]
                                                for t, s in rows]), "",
@@ -578,11 +612,11 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
     for row in rows:
         cells = cells_by_row[row]
         facts = verdicts(row, cells, experts[row])
-        n_seeds = sorted({len(c.seeds) for c in cells.values()})
+        seeds = ", ".join(f"{R.VARIANTS[s].name} {len(c.seeds)}" for s, c in cells.items()) or "0"
         ups = sorted({r.updates for c in cells.values() for r in c.runs})
-        head = (f"- **{row[0]} {row[1]}** (seeds per variant: {'/'.join(map(str, n_seeds)) or 0}; updates reached: "
-                f"{fmt_steps(ups[-1]) if ups else 0})")
-        md.append(f"{head}: " + (" ".join(facts) if facts else f"{DASH} (neither TD3+BC/TD3BC++ nor BEAR-QL/BEAR++ evaluated)"))
+        head = f"- **{row[0]} {row[1]}** (seeds: {seeds}; updates reached: up to {fmt_steps(ups[-1]) if ups else 0})"
+        md.append(f"{head}: " + (" ".join(facts) if facts else
+                                 f"{DASH} (neither TD3+BC/TD3BC++ nor BEAR-QL/BEAR++ evaluated)"))
     md.append("")
 
     md += ["## Figures", ""]

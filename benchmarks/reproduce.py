@@ -4,10 +4,17 @@ A study is a grid of algorithm variants x datasets (task x setting) x seeds. Eve
 td3bc_pp.py or bear_pp.py, started as its own process with one torch thread; up to --jobs run at
 once. The datasets are built first (once; an existing file is reused) with make_contaminated.py.
 
-    # the issue's study, reduced scale (about a day on 2 CPU cores; see docs in the report)
+    # all 7 variants x 3 datasets x 3 seeds at a reduced scale of 100k updates (on locally made data
+    # the TD3+BC collapse showed within ~100k updates, REFERENCE.md); see the cost estimate below
     python benchmarks/reproduce.py --datasets walker2d:ER5 walker2d:ER7 halfcheetah:ER7 \\
-        --updates 100000 --eval-every 5000 --dataset-size 1000000 --gp-closed-form --out studies/er
-    python benchmarks/report.py studies/er                    # table, verdicts, plots
+        --updates 100000 --eval-every 5000 --dataset-size 1000000 --gp-closed-form --out runs/study-er
+    python benchmarks/report.py runs/study-er                 # table, verdicts, plots
+    python benchmarks/reproduce.py ... --dry-run              # the commands; what is done already
+
+Cost of that study on a 2-core CPU, estimated from the one-thread speeds measured before
+(REFERENCE.md: TD3+BC ~ 160-215 updates/s, TD3BC++ ~ 46-74, BEAR-QL ~ 4x TD3+BC's time per
+update), not measured with this script: ~25 core-hours of updates plus evaluations, so roughly
+12-16 h with --jobs 2, plus building the datasets.
 
 Layout of the study folder --out:
     study.json                                  manifest: commands, scale, hardware, statuses
@@ -47,13 +54,13 @@ class Variant:
 VARIANTS = {v.slug: v for v in (
     Variant("bc", "BC", "td3bc_pp.py", ("--alpha", "0", "--gp-lambda", "0", "--no-cr")),
     Variant("td3bc", "TD3+BC", "td3bc_pp.py", ("--gp-lambda", "0", "--no-cr")),
-    Variant("td3bc_gp", "+GP", "td3bc_pp.py", ("--no-cr",)),
-    Variant("td3bc_cr", "+CR", "td3bc_pp.py", ("--gp-lambda", "0")),
+    Variant("td3bc_gp", "TD3+BC+GP", "td3bc_pp.py", ("--no-cr",)),
+    Variant("td3bc_cr", "TD3+BC+CR", "td3bc_pp.py", ("--gp-lambda", "0")),
     Variant("td3bc_pp", "TD3BC++", "td3bc_pp.py", ()),
     Variant("bear_ql", "BEAR-QL", "bear_pp.py", ("--gp-lambda", "0", "--no-cr")),
     Variant("bear_pp", "BEAR++", "bear_pp.py", ()),
 )}
-_ALIASES = {"td3+bc+gp": "td3bc_gp", "td3+bc+cr": "td3bc_cr", "gp": "td3bc_gp", "cr": "td3bc_cr",
+_ALIASES = {"+gp": "td3bc_gp", "+cr": "td3bc_cr", "gp": "td3bc_gp", "cr": "td3bc_cr",
             "td3bc+gp": "td3bc_gp", "td3bc+cr": "td3bc_cr", "bear": "bear_ql", "bearql": "bear_ql"}
 
 # Settings of the paper (Appendix A): ER-k = the final k*10 % of the expert data replaced by random
@@ -157,7 +164,7 @@ def parse_dataset(spec):
     return task, f"ER{round(ratio * 10, 4):g}", ratio
 
 
-def plan_datasets(specs, files, size, data_dir="data"):
+def plan_datasets(specs, files, size, data_dir=os.path.join(ROOT, "data")):
     """The datasets of the study. `specs` are TASK:SETTING strings, `files` maps TASK:SETTING to a
     prebuilt file (--dataset-file); a spec without a file is built into
     <data_dir>/<task>-<setting>-<size>.npz."""
@@ -183,7 +190,8 @@ def plan_datasets(specs, files, size, data_dir="data"):
             build = ["python", "make_contaminated.py", "--paper", task, setting, "--local", "--size", str(size),
                      "--out", path]
         else:  # the same recipe as --paper ... --local, at a share the paper did not use
-            build = ["python", "make_contaminated.py", "--expert", f"policy:{cmd_path(os.path.join(ROOT, 'experts', task + '_expert.pt'))}"]
+            expert = cmd_path(os.path.join(ROOT, "experts", f"{task}_expert.pt"))
+            build = ["python", "make_contaminated.py", "--expert", f"policy:{expert}"]
             if ratio > 0:
                 build += ["--non-expert", f"random:{LOCAL_TASKS[task]}"]
             build += ["--ratio", f"{ratio:g}", "--task", task, "--size", str(size), "--out", path]
@@ -272,6 +280,19 @@ def saved_updates(run_dir):
         return None
 
 
+def scale_warnings(plan, scale):
+    """Finished or resumable runs made with another --total-updates than this study asks for: the
+    trainer keeps a run's saved flags, so they stay at their own scale (said, not hidden)."""
+    out = []
+    for run, state, _ in plan:
+        made = saved_updates(run.run_dir) if state in ("done", "resume") else None
+        if made is not None and made != scale.updates:
+            out.append(f"{run.name} was made with --total-updates {made} (this study asks {scale.updates}); "
+                       f"it {'is kept' if state == 'done' else 'resumes'} at {made}; delete "
+                       f"{run.run_dir} to rerun it at the new scale")
+    return out
+
+
 def progress_text(run_dir):
     """'(update 15000/100000)' from the run's progress.csv and config.json, '' when unknown."""
     try:
@@ -326,6 +347,15 @@ def hardware_info(jobs):
             "gpu": gpu, "threads_per_run": 1, "jobs": jobs}
 
 
+def study_command(argv):
+    """This study's reproduce.py command line, runnable as it stands (with a `cd` where it was started
+    outside the repository root, as its relative paths are relative to that folder)."""
+    cwd, me = os.getcwd(), os.path.abspath(__file__)
+    rel = os.path.relpath(me, cwd)
+    cmd = shell(["python", me if rel.startswith("..") else rel, *argv])
+    return cmd if os.path.samefile(cwd, ROOT) else f"cd {shlex.quote(cwd)} && {cmd}"
+
+
 def write_json(path, obj):
     tmp = f"{path}.{os.getpid()}.tmp"
     with open(tmp, "w") as f:
@@ -346,18 +376,26 @@ def manifest(args, argv, scale, datasets, runs, records, hardware, previous, sta
                          "resume_command": shell(run.resume_command), "state_before": rec.get("state"),
                          "status": rec.get("status", "pending"), "returncode": rec.get("returncode"),
                          "wall_s": rec.get("wall_s", 0.0), "wall_s_total": round(wall, 1)})
+    # Runs and datasets of earlier invocations that this one does not name stay in the manifest.
+    names = {r.name for r in runs}
+    out_runs += [r for r in (previous or {}).get("runs", []) if r.get("name") not in names]
+    out_data = [{"key": d.key, "task": d.task, "setting": d.setting, "ratio": d.ratio, "path": d.path,
+                 "build_command": shell(d.build) if d.build else None,
+                 "build_log": records.get("build__" + d.key, {}).get("log"),
+                 "build_status": records.get("build__" + d.key, {}).get("status")} for d in datasets]
+    keys = {d.key for d in datasets}
+    out_data += [d for d in (previous or {}).get("datasets", []) if d.get("key") not in keys]
+    slugs = list(args.variants) + [v["slug"] for v in (previous or {}).get("variants", [])
+                                   if v.get("slug") in VARIANTS and v["slug"] not in args.variants]
     invocations = list((previous or {}).get("invocations", []))
     invocations.append({"argv": argv, "time": started, "jobs": args.jobs})
     return {"format": "study-v1", "tool": "benchmarks/reproduce.py",
-            "command": shell(["python", "benchmarks/reproduce.py", *argv]), "cwd": "repository root",
-            "python": sys.executable, "note": "commands start with `python` and run in the repository root",
+            "command": study_command(argv), "command_cwd": os.getcwd(), "runs_cwd": ROOT, "python": sys.executable,
+            "note": "the run and build commands start with `python` and run in runs_cwd (the repository root)",
             "scale": dataclasses.asdict(scale), "seeds": list(args.seeds),
             "variants": [{"slug": s, "name": VARIANTS[s].name, "script": VARIANTS[s].script,
-                          "flags": list(VARIANTS[s].flags)} for s in args.variants],
-            "datasets": [{"key": d.key, "task": d.task, "setting": d.setting, "ratio": d.ratio, "path": d.path,
-                          "build_command": shell(d.build) if d.build else None,
-                          "build_log": records.get("build__" + d.key, {}).get("log"),
-                          "build_status": records.get("build__" + d.key, {}).get("status")} for d in datasets],
+                          "flags": list(VARIANTS[s].flags)} for s in slugs],
+            "datasets": out_data,
             "extra": {"all": list(args.extra), "td3bc_pp.py": list(args.extra_td3bc),
                       "bear_pp.py": list(args.extra_bear), "gp_closed_form": args.gp_closed_form,
                       "preset": args.preset, "device": args.device},
@@ -408,6 +446,8 @@ def run_pool(tasks, jobs, poll=0.2, grace=20.0, describe=None, status_every=600.
                     print(f"  failed to start {key}: {e}", flush=True)
                     continue
                 running[key] = (proc, f, time.time())
+                f.write(f"=== pid {proc.pid}\n")
+                f.flush()
                 print(f"  started  {key}  (log {log})", flush=True)
             time.sleep(poll)
             for key, (proc, f, t0) in list(running.items()):
@@ -480,7 +520,8 @@ def parse_args(argv=None):
     p.add_argument("--data-dir", type=str, default=os.path.join(ROOT, "data"), help="where built datasets go")
     p.add_argument("--jobs", type=int, default=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                    else os.cpu_count(), help="parallel processes (default: the number of cores)")
-    p.add_argument("--out", type=str, default=os.path.join(ROOT, "studies", "reproduce"), help="study folder")
+    p.add_argument("--out", type=str, default=os.path.join(ROOT, "runs", "study"),
+                   help="study folder (default runs/study, inside the git-ignored runs/)")
     p.add_argument("--gp-closed-form", action="store_true",
                    help="pass --gp-closed-form (same GP, faster) to the trainers that have it")
     p.add_argument("--preset", type=str, default=None, choices=["paper"], help="pass --preset paper (Table 6)")
@@ -550,10 +591,43 @@ def main(argv=None):
             print(f"dataset {d.key}: " + (f"build  {shell(d.build)}" if d in builds else f"exists {d.path}"))
         for run, state, cmd in plan:
             print(f"[{state}] {run.name}: " + (shell(cmd) if cmd else f"skip ({run.run_dir}/policy.pt exists)"))
+        for w in scale_warnings(plan, scale):
+            print(f"warning: {w}")
         return 0
 
     os.makedirs(os.path.join(out, "runs"), exist_ok=True)
     os.makedirs(os.path.join(out, "logs"), exist_ok=True)
+    lock = take_lock(out)
+    try:
+        return _run_study(args, argv, out, scale, datasets, runs, by_name, builds, plan)
+    finally:
+        os.remove(lock)
+
+
+def take_lock(out):
+    """<out>/.lock holds the pid of the reproduce.py running this study; a second one refuses to start
+    (it would train the same runs twice). A lock whose process is gone is taken over."""
+    path = os.path.join(out, ".lock")
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                with open(path) as f:
+                    pid = int(f.read().strip() or 0)
+                os.kill(pid, 0)
+            except (OSError, ValueError):
+                os.remove(path)  # stale: its process is gone
+                continue
+            raise UsageError(f"another reproduce.py (pid {pid}) is running the study {cmd_path(out)}; wait for it "
+                             f"or stop it (if it is gone, remove {cmd_path(path)})")
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return path
+    raise UsageError(f"cannot take the lock {cmd_path(path)}; remove it if no reproduce.py is running")
+
+
+def _run_study(args, argv, out, scale, datasets, runs, by_name, builds, plan):
     previous = None
     manifest_path = os.path.join(out, "study.json")
     if os.path.isfile(manifest_path):
@@ -576,7 +650,8 @@ def main(argv=None):
         print(f"building {len(builds)} dataset(s) ...", flush=True)
         for d in builds:
             os.makedirs(os.path.dirname(abs_path(d.path)), exist_ok=True)
-        tasks = [("build__" + d.key, d.build, cmd_path(os.path.join(out, "logs", f"build__{d.key}.log"))) for d in builds]
+        tasks = [("build__" + d.key, d.build, cmd_path(os.path.join(out, "logs", f"build__{d.key}.log")))
+                 for d in builds]
         results, interrupted = run_pool(tasks, args.jobs)
         for (key, _, log), d in zip(tasks, builds):
             res = results.get(key, {"status": "interrupted" if interrupted else "failed", "returncode": None})
@@ -585,15 +660,9 @@ def main(argv=None):
             if not ok:
                 failed_data[d.path] = log
     # 2. runs
-    tasks, warnings = [], []
+    tasks, warnings = [], scale_warnings(plan, scale)
     for run, state, cmd in plan:
         rec = records.setdefault(run.name, {"state": state, "log": run.log})
-        if state in ("done", "resume"):
-            made = saved_updates(run.run_dir)
-            if made is not None and made != scale.updates:
-                warnings.append(f"{run.name} was made with --total-updates {made} (this study asks {scale.updates}); "
-                                f"it {'is kept' if state == 'done' else 'resumes'} at {made}; delete "
-                                f"{run.run_dir} to rerun it at the new scale")
         if state == "done":
             rec["status"] = "skipped (finished)"
             continue
@@ -636,7 +705,8 @@ def main(argv=None):
         print(f"warning: {w}")
     for key, r in failed:
         why = r.get("error") or (r["status"] if r.get("returncode") is None else f"exit {r['returncode']}")
-        print(f"FAILED {key}: {why}; log {r.get('log')}" + (f"\n    {last_line(r.get('log'))}" if last_line(r.get("log")) else ""))
+        tail = last_line(r.get("log"))
+        print(f"FAILED {key}: {why}; log {r.get('log')}" + (f"\n    {tail}" if tail else ""))
     print(f"manifest {cmd_path(manifest_path)}; report: python benchmarks/report.py {cmd_path(out)}")
     if interrupted:
         print("interrupted: run the same command again to resume (finished runs are skipped)")

@@ -1,0 +1,431 @@
+"""benchmarks/reproduce.py (the study runner) and benchmarks/report.py (Table 1, verdicts, plots).
+
+The expected commands are written out from the issue's variant list, and the expected table cells
+are computed by hand from the hand-written progress.csv values, not by calling the code under test.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import report as RR  # noqa: E402
+import reproduce as RP  # noqa: E402
+from helpers import write_dataset  # noqa: E402
+
+TINY = ["--updates", "20", "--eval-every", "10", "--eval-episodes", "1", "--save-every", "10", "--seeds", "0",
+        "--extra=--batch-size 32 --gp-repeats 2 --diag-size 20"]
+
+
+def flag(cmd, name):
+    """The value after `name` in an argv list."""
+    return cmd[cmd.index(name) + 1]
+
+
+def run_cli(script, *args, timeout=120):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", script), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+# ---------------------------------------------------------------- grid and commands
+# Written out from the issue: variant -> (script, flags).
+ISSUE_VARIANTS = {
+    "bc": ("td3bc_pp.py", ["--alpha", "0", "--gp-lambda", "0", "--no-cr"]),
+    "td3bc": ("td3bc_pp.py", ["--gp-lambda", "0", "--no-cr"]),
+    "td3bc_gp": ("td3bc_pp.py", ["--no-cr"]),
+    "td3bc_cr": ("td3bc_pp.py", ["--gp-lambda", "0"]),
+    "td3bc_pp": ("td3bc_pp.py", []),
+    "bear_ql": ("bear_pp.py", ["--gp-lambda", "0", "--no-cr"]),
+    "bear_pp": ("bear_pp.py", []),
+}
+
+
+def test_variant_names_and_aliases():
+    names = ["BC", "TD3+BC", "+GP", "+CR", "TD3BC++", "BEAR-QL", "BEAR++"]
+    assert [RP.parse_variant(n) for n in names] == list(ISSUE_VARIANTS)
+    assert RP.parse_variant("td3bc_pp") == "td3bc_pp" and RP.parse_variant("TD3+BC+GP") == "td3bc_gp"
+    with pytest.raises(RP.UsageError, match="unknown variant"):
+        RP.parse_variant("CQL")
+
+
+def test_dataset_specs():
+    assert RP.parse_dataset("walker2d:ER5") == ("walker2d", "ER5", 0.5)
+    assert RP.parse_dataset("walker:er3") == ("walker2d", "ER3", 0.3)
+    assert RP.parse_dataset("cheetah:EM") == ("halfcheetah", "EM", None)
+    assert RP.parse_dataset("walker2d:0.4") == ("walker2d", "ER4", 0.4)
+    assert RP.parse_dataset("hopper:25%") == ("hopper", "ER2.5", 0.25)
+    for bad in ("walker2d", "walker2d:ER11", "walker2d:foo", "walker2d:-0.1", ":ER5"):
+        with pytest.raises(RP.UsageError):
+            RP.parse_dataset(bad)
+
+
+def test_dataset_build_commands(tmp_path):
+    ds = RP.plan_datasets(["walker2d:ER5", "halfcheetah:EM", "walker2d:0.4", "walker2d:ER5"], [], 5000)
+    assert [d.key for d in ds] == ["walker2d-ER5", "halfcheetah-EM", "walker2d-ER4"]  # duplicates dropped
+    assert ds[0].build == ["python", "make_contaminated.py", "--paper", "walker2d", "ER5", "--local", "--size", "5000",
+                           "--out", "data/walker2d-ER5-5000.npz"]
+    assert ds[1].build == ["python", "make_contaminated.py", "--paper", "halfcheetah", "EM", "--local",
+                           "--size", "5000", "--out", "data/halfcheetah-EM-5000.npz"]
+    # the free form: the --paper --local recipe (bundled expert + uniform random actions) at another share
+    assert ds[2].build == ["python", "make_contaminated.py", "--expert", "policy:experts/walker2d_expert.pt",
+                           "--non-expert", "random:Walker2d-v5", "--ratio", "0.4", "--task", "walker2d",
+                           "--size", "5000", "--out", "data/walker2d-ER4-5000.npz"]
+    # a prebuilt file replaces the build, for a spec in --datasets or one of its own
+    f = write_dataset(tmp_path / "tiny.npz", n=50)
+    ds = RP.plan_datasets(["walker2d:ER5"], [("walker2d:ER5", str(f)), ("hopper:ER7", str(f))], 5000)
+    assert [(d.key, d.path, d.build) for d in ds] == [("walker2d-ER5", str(f), None), ("hopper-ER7", str(f), None)]
+    with pytest.raises(RP.UsageError, match="dataset-file"):
+        RP.plan_datasets(["door:ER5"], [], 100)  # nothing bundled to build Adroit data from
+
+
+def test_grid_commands_match_the_issue(tmp_path):
+    out = str(tmp_path / "study")
+    ds = RP.plan_datasets(["walker2d:ER5", "walker2d:ER7"], [], 1000)
+    scale = RP.Scale(updates=300, eval_every=50, eval_episodes=3, save_every=100, dataset_size=1000)
+    runs = RP.build_commands(list(ISSUE_VARIANTS), ds, [0, 1, 2], scale, out)
+    assert len(runs) == 7 * 2 * 3 and len({r.name for r in runs}) == 42
+    for r in runs:
+        script, flags = ISSUE_VARIANTS[r.variant]
+        assert r.command[:2 + len(flags)] == ["python", script, *flags]
+        for opt in ("--alpha", "--gp-lambda"):
+            assert r.command.count(opt) == flags.count(opt)  # nothing else sets them
+        assert ("--no-cr" in r.command) == ("--no-cr" in flags)
+        assert flag(r.command, "--dataset") == f"data/{r.task}-{r.setting}-1000.npz"
+        assert flag(r.command, "--seed") == str(r.seed)
+        assert (flag(r.command, "--total-updates"), flag(r.command, "--eval-every"), flag(r.command, "--eval-episodes"),
+                flag(r.command, "--save-every"), flag(r.command, "--threads")) == ("300", "50", "3", "100", "1")
+        assert r.name == f"{r.variant}__{r.task}-{r.setting}__s{r.seed}"
+        assert flag(r.command, "--runs-dir") == os.path.join(out, "runs") and flag(r.command, "--run-name") == r.name
+        assert r.run_dir == os.path.join(out, "runs", r.name) and r.log == os.path.join(out, "logs", r.name + ".log")
+        assert r.resume_command == ["python", script, "--resume", r.run_dir]
+
+
+def test_passthrough_flags(tmp_path):
+    ds = RP.plan_datasets(["walker2d:ER5"], [], 1000)
+    runs = RP.build_commands(["td3bc_pp", "bear_pp"], ds, [0], RP.Scale(), str(tmp_path), extra=["--batch-size", "64"],
+                             extra_td3bc=["--gp-every", "3"], extra_bear=["--warmup-steps", "10"],
+                             gp_closed_form=True, preset="paper")
+    td3, bear = runs[0].command, runs[1].command
+    assert flag(td3, "--preset") == "paper" and flag(bear, "--preset") == "paper"
+    assert flag(td3, "--batch-size") == "64" and flag(bear, "--batch-size") == "64"
+    assert flag(td3, "--gp-every") == "3" and "--gp-every" not in bear
+    assert flag(bear, "--warmup-steps") == "10" and "--warmup-steps" not in td3
+    assert "--gp-closed-form" in td3
+    with open(os.path.join(ROOT, "bear_pp.py")) as f:  # passed to bear_pp.py only if it defines the flag
+        assert ("--gp-closed-form" in bear) == ('"--gp-closed-form"' in f.read())
+
+
+def test_skip_resume_restart(tmp_path):
+    ds = RP.plan_datasets(["walker2d:ER5"], [], 1000)
+    (run,) = RP.build_commands(["td3bc"], ds, [0], RP.Scale(), str(tmp_path))
+    assert RP.next_command(run) == ("fresh", run.command)
+    os.makedirs(run.run_dir)
+    for name in ("config.json", "progress.csv"):  # stopped before its first checkpoint
+        open(os.path.join(run.run_dir, name), "w").close()
+    assert RP.next_command(run) == ("restart", run.command)
+    RP.clear_stale(run.run_dir)
+    assert not os.path.exists(run.run_dir)
+    os.makedirs(run.run_dir)
+    open(os.path.join(run.run_dir, "checkpoint.pt"), "w").close()
+    assert RP.next_command(run) == ("resume", ["python", "td3bc_pp.py", "--resume", run.run_dir])
+    open(os.path.join(run.run_dir, "policy.pt"), "w").close()
+    assert RP.next_command(run) == ("done", None)
+    # a folder with files the runner does not know is left alone
+    other = tmp_path / "runs" / "x"
+    other.mkdir(parents=True)
+    (other / "config.json").write_text("{}")
+    (other / "notes.txt").write_text("keep me")
+    with pytest.raises(OSError, match="notes.txt"):
+        RP.clear_stale(str(other))
+    assert (other / "notes.txt").read_text() == "keep me"
+
+
+def test_dry_run_prints_plan_and_writes_nothing(tmp_path, capsys):
+    data = write_dataset(tmp_path / "tiny.npz", n=50)
+    out = tmp_path / "study"
+    for name, files in (("td3bc__hopper-ER5__s1", ["config.json", "checkpoint.pt"]),
+                        ("td3bc__hopper-ER5__s2", ["config.json", "checkpoint.pt", "policy.pt"])):
+        (out / "runs" / name).mkdir(parents=True)
+        for f in files:
+            (out / "runs" / name / f).write_text("")
+    rc = RP.main(["--dry-run", "--variants", "TD3+BC", "--seeds", "0", "1", "2", "--dataset-file", f"hopper:ER5={data}",
+                  "--datasets", "walker2d:ER3", "--data-dir", str(tmp_path / "data"), "--dataset-size", "777",
+                  "--updates", "40", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0
+    assert "6 runs (1 finished, 1 to resume, 4 to start); 1 dataset(s) to build" in text
+    assert (f"build  python make_contaminated.py --paper walker2d ER3 --local --size 777 --out "
+            f"{tmp_path / 'data' / 'walker2d-ER3-777.npz'}") in text
+    assert f"dataset hopper-ER5: exists {data}" in text
+    assert f"[fresh] td3bc__hopper-ER5__s0: python td3bc_pp.py --gp-lambda 0 --no-cr --dataset {data} --seed 0 " \
+           f"--total-updates 40" in text
+    s1 = out / "runs" / "td3bc__hopper-ER5__s1"
+    assert f"[resume] td3bc__hopper-ER5__s1: python td3bc_pp.py --resume {s1}" in text
+    assert "[done] td3bc__hopper-ER5__s2: skip" in text
+    assert sorted(os.listdir(out)) == ["runs"] and not (tmp_path / "data").exists()
+
+
+def test_bad_flags_exit_2():
+    res = run_cli("reproduce.py", "--variants", "CQL", "--dry-run")
+    assert res.returncode == 2 and res.stderr.startswith("error: unknown variant 'CQL'")
+    res = run_cli("reproduce.py", "--dataset-file", "hopper:ER5=/nonexistent.npz", "--dry-run")
+    assert res.returncode == 2 and "no such file" in res.stderr
+
+
+# ---------------------------------------------------------------- a real tiny study
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("study")
+    data = write_dataset(tmp / "hopper.npz", n=600)
+    out = tmp / "study"
+    args = ["--variants", "TD3+BC", "TD3BC++", "--dataset-file", f"hopper:ER5={data}", "--jobs", "2", *TINY,
+            "--out", str(out)]
+    res = run_cli("reproduce.py", *args)
+    return out, args, res
+
+
+def test_study_runs_end_to_end(tiny_study):
+    out, args, res = tiny_study
+    assert res.returncode == 0, res.stdout + res.stderr
+    for name, algo in (("td3bc__hopper-ER5__s0", "TD3+BC"), ("td3bc_pp__hopper-ER5__s0", "TD3BC++")):
+        run = out / "runs" / name
+        assert {"config.json", "progress.csv", "checkpoint.pt", "q_values.npz", "policy.pt"} <= set(os.listdir(run))
+        cfg = json.loads((run / "config.json").read_text())
+        got = (cfg["algo"], cfg["total_updates"], cfg["eval_every"], cfg["threads"], cfg["seed"])
+        assert got == (algo, 20, 10, 1, 0)
+        assert [r["step"] for r in RR.read_progress(str(run / "progress.csv"))] == [10, 20]
+        assert "done in" in (out / "logs" / f"{name}.log").read_text()
+    m = json.loads((out / "study.json").read_text())
+    assert m["scale"] == {"updates": 20, "eval_every": 10, "eval_episodes": 1, "save_every": 10,
+                          "dataset_size": 1_000_000}
+    assert m["hardware"]["threads_per_run"] == 1 and m["hardware"]["cpu_model"] and m["hardware"]["torch"]
+    cmds = {r["name"]: r["command"] for r in m["runs"]}
+    assert "td3bc_pp.py --gp-lambda 0 --no-cr --dataset" in cmds["td3bc__hopper-ER5__s0"]
+    assert "--batch-size 32 --gp-repeats 2 --diag-size 20" in cmds["td3bc_pp__hopper-ER5__s0"]
+    assert {r["status"] for r in m["runs"]} == {"finished"}
+
+    # rerun: both finished, nothing runs
+    again = run_cli("reproduce.py", *args)
+    assert again.returncode == 0 and "2 skipped (finished)" in again.stdout and "started" not in again.stdout
+
+    # an interrupted run (checkpoint at update 10, no policy.pt) is resumed, with the same result
+    run = out / "runs" / "td3bc__hopper-ER5__s0"
+    before = (run / "progress.csv").read_text()
+    os.remove(run / "policy.pt")
+    resumed = run_cli("reproduce.py", *args)
+    assert resumed.returncode == 0, resumed.stdout
+    assert "1 finished, 1 skipped (finished)" in resumed.stdout
+    log = (out / "logs" / "td3bc__hopper-ER5__s0.log").read_text()
+    assert f"python td3bc_pp.py --resume {run}" in log and "resumed" in log and "at update 10" in log
+    assert (run / "policy.pt").exists() and (run / "progress.csv").read_text() == before
+
+
+def test_report_of_the_tiny_study(tiny_study):
+    out, _, res = tiny_study
+    assert res.returncode == 0
+    rep = run_cli("report.py", str(out), "--no-plots")
+    assert rep.returncode == 0, rep.stderr
+    md = (out / "report.md").read_text()
+    # by hand: mean and population std of the two evaluations' normalised scores (K = 10 > 2)
+    cells = []
+    for name in ("td3bc__hopper-ER5__s0", "td3bc_pp__hopper-ER5__s0"):
+        s = [r["eval/normalized_score"] for r in RR.read_progress(str(out / "runs" / name / "progress.csv"))]
+        m = (s[0] + s[1]) / 2
+        cells.append(f"{m:.1f} ± {abs(s[0] - s[1]) / 2:.1f}")
+    assert f"| hopper | ER5 | {cells[0]} | {cells[1]} |" in md
+    assert "| Task | Setting | TD3+BC | TD3BC++ |" in md
+    assert "20 updates per run" in md and "- CPU: " in md
+    assert "--run-name td3bc__hopper-ER5__s0" in md  # the commands, from the manifest
+
+
+def test_failed_run_is_reported(tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_text("not an npz")
+    out = tmp_path / "study"
+    res = run_cli("reproduce.py", "--variants", "BC", "--dataset-file", f"hopper:ER5={bad}", *TINY, "--out", str(out))
+    assert res.returncode == 1
+    log = out / "logs" / "bc__hopper-ER5__s0.log"
+    assert f"FAILED bc__hopper-ER5__s0: exit 2; log {log}" in res.stdout
+    assert "error: cannot read" in log.read_text()
+    assert json.loads((out / "study.json").read_text())["runs"][0]["status"] == "failed"
+
+
+# ---------------------------------------------------------------- report on hand-written runs
+CSV_HEAD = ["step", "eval/normalized_score", "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert",
+            "gp/grad_norm_mean", "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
+            "diag/q_expert_mean", "diag/q_nonexpert_mean"]
+
+
+def write_run(study, name, scores, done=True, diag=True, q=False):
+    run = study / "runs" / name
+    run.mkdir(parents=True)
+    head = CSV_HEAD if diag else CSV_HEAD[:2]
+    lines = [",".join(head)]
+    for i, s in enumerate(scores):
+        vals = [1000 * (i + 1), s] + ([0.5 + i, 2.0 * (i + 1), "" if "gp" not in name and "pp" not in name else 1.0,
+                                       0.1, 0.2 * (i + 1), 3.0, 1.0] if diag else [])
+        lines.append(",".join(map(str, vals)))
+    (run / "progress.csv").write_text("\n".join(lines) + "\n")
+    if done:
+        (run / "policy.pt").write_text("")
+    if q:
+        rng = np.random.default_rng(0)
+        n = len(scores)
+        np.savez(run / "q_values.npz", step=1000 * np.arange(1, n + 1),
+                 q_expert=rng.normal(3, 1, (n, 30)).astype(np.float32),
+                 q_nonexpert=rng.normal(1, 1, (n, 40)).astype(np.float32))
+    return run
+
+
+@pytest.fixture
+def hand_study(tmp_path):
+    study = tmp_path / "hand"
+    write_run(study, "td3bc__walker2d-ER5__s0", [20, 80, 10, 20, 30], q=True)
+    write_run(study, "td3bc__walker2d-ER5__s1", [30, 70, 30, 10, 20])
+    write_run(study, "td3bc_pp__walker2d-ER5__s0", [20, 60, 90, 95, 100], done=False, q=True)
+    write_run(study, "td3bc__walker2d-ER7__s0", [10, 12], diag=False)
+    (study / "runs" / "bear_ql__walker2d-ER5__s0").mkdir(parents=True)  # started, no evaluation yet
+    (study / "runs" / "bear_ql__walker2d-ER5__s0" / "progress.csv").write_text("step,eval/normalized_score\n")
+    (study / "runs" / "scratch").mkdir()  # not a run folder: ignored
+    return study
+
+
+def section_rows(md, heading):
+    """{(task, setting): [cells]} of the table under `## heading`."""
+    part = md.split(f"## {heading}", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in part.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and cells[0] not in ("Task",):
+            rows[(cells[0], cells[1])] = cells[2:]
+    return rows
+
+
+def test_report_table_by_hand(hand_study):
+    md, _, notes = RR.build_report(str(hand_study), final_evals=3, plots=False, expert_scores={"walker2d": 100.0})
+    assert "| Task | Setting | TD3+BC | TD3BC++ | BEAR-QL |" in md
+    t1 = section_rows(md, "Table 1")
+    # TD3+BC ER5, final 3 of each seed: {10, 20, 30} and {30, 10, 20} -> mean 20, std sqrt(400/6) = 8.165
+    # TD3BC++ ER5, one seed: {90, 95, 100} -> 95, sqrt(50/3) = 4.08; TD3+BC ER7 has 2 < 3 evals: {10, 12} -> 11, 1
+    assert t1[("walker2d", "ER5")] == ["20.0 ± 8.2", "95.0 ± 4.1", "—"]
+    assert t1[("walker2d", "ER7")] == ["11.0 ± 1.0", "—", "—"]
+    assert list(t1) == [("walker2d", "ER5"), ("walker2d", "ER7")]
+    # peak of the seed mean: TD3+BC ER5 (25, 75, 20, 15, 25) -> 75 at update 2000
+    assert section_rows(md, "Peak score")[("walker2d", "ER5")] == ["75.0 @ 2k", "100.0 @ 5k", "—"]
+    assert section_rows(md, "Runs found")[("walker2d", "ER5")] == ["2 · 5k", "1 · 5k (1 unfinished)",
+                                                                    "0 · 0 (1 unfinished)"]
+    verdict = [ln for ln in md.splitlines() if ln.startswith("- **walker2d ER5**")][0]
+    assert "TD3+BC final 20.0 ± 8.2 vs. peak 75.0 at update 2k: final = 27 % of peak → **collapse**" in verdict
+    assert "TD3BC++ final 95.0 ± 4.1: 5.0 points below the expert score 100.0" in verdict
+    assert "→ **within 10 points of it**; 75.0 points **above** TD3+BC" in verdict
+    verdict7 = [ln for ln in md.splitlines() if ln.startswith("- **walker2d ER7**")][0]
+    assert "final = 92 % of peak → no collapse" in verdict7 and "TD3BC++: no evaluations" in verdict7
+    assert any("scratch" in n for n in notes)
+    # default K = 10: all five evaluations of both seeds, sum 320 -> 32.0, population std sqrt(516) = 22.7
+    md10, _, _ = RR.build_report(str(hand_study), plots=False)
+    assert section_rows(md10, "Table 1")[("walker2d", "ER5")][0] == "32.0 ± 22.7"
+    assert "expert score unknown" in md10  # nothing to take it from: said, not invented
+
+
+def test_report_without_matplotlib(hand_study, monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+    md, pngs, _ = RR.build_report(str(hand_study), final_evals=3)
+    assert pngs == [] and not (hand_study / "plots").exists()
+    assert "matplotlib is not installed. `pip install matplotlib`" in md
+    assert "| walker2d | ER5 | 20.0 ± 8.2 |" in md
+
+
+def test_report_plots(hand_study, tmp_path):
+    pytest.importorskip("matplotlib")
+    plots, md_path = tmp_path / "figs", tmp_path / "out" / "r.md"
+    res = run_cli("report.py", str(hand_study), "--final-evals", "3", "--plots", str(plots), "--md", str(md_path))
+    assert res.returncode == 0, res.stderr
+    want = ["curves_walker2d-ER5.png", "curves_walker2d-ER7.png", "gradnorm_walker2d-ER5.png",
+            "divergence_walker2d-ER5.png", "qhist_walker2d-ER5.png"]
+    assert sorted(os.listdir(plots)) == sorted(want)  # ER7 has no diag columns: curves only
+    for name in want:
+        assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = md_path.read_text()
+    assert "](../figs/qhist_walker2d-ER5.png)" in md and "](../figs/curves_walker2d-ER7.png)" in md
+
+
+# ---------------------------------------------------------------- the expert score
+def test_expert_score_from_dataset_episodes(tmp_path):
+    # episodes: expert, 3 steps, terminates (return 3); expert, 4 steps, time limit (8); expert, 2 steps,
+    # cut by the non-expert part (left out); non-expert, 2 steps. ref (0, 10): (3 + 8) / 2 -> 55.
+    rew = np.array([1, 1, 1, 2, 2, 2, 2, 5, 5, 0, 0], np.float32)
+    term = np.zeros(11, bool)
+    term[2] = True
+    tout = np.zeros(11, bool)
+    tout[[6, 8, 10]] = True
+    exp = np.arange(11) < 9
+    np.savez(tmp_path / "d.npz", rewards=rew, terminals=term, timeouts=tout, is_expert=exp)
+    assert RR._dataset_expert_score(str(tmp_path / "d.npz"), 0.0, 10.0) == (55.0, 2)
+
+
+def test_expert_score_from_policy_file(tmp_path):
+    torch = pytest.importorskip("torch")
+    torch.save({"format": "policy-v1", "eval_normalized": 97.5}, tmp_path / "expert.pt")
+    cfg = {"dataset_metadata": {"sources": [{"role": "expert", "spec": f"policy:{tmp_path / 'expert.pt'}"}]}}
+    run = RR.RunData("td3bc__walker2d-ER5__s0", "td3bc", "walker2d", "ER5", 0, str(tmp_path), [], cfg, True)
+    score, where = RR.expert_reference("walker2d", [run], {})
+    assert score == 97.5 and "expert.pt" in where
+    assert RR.expert_reference("walker2d", [run], {"walker2d": 90.0}) == (90.0, "given with --expert-score")
+
+
+# ---------------------------------------------------------------- one study at a time, scale changes, Ctrl-C
+def test_lock_refuses_a_second_runner(tmp_path):
+    lock = RP.take_lock(str(tmp_path))
+    with pytest.raises(RP.UsageError, match=f"pid {os.getpid()}"):
+        RP.take_lock(str(tmp_path))
+    os.remove(lock)
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    with open(lock, "w") as f:  # a lock left by a process that no longer exists is taken over
+        f.write(gone.stdout.strip())
+    assert RP.take_lock(str(tmp_path)) == lock
+    assert open(lock).read() == str(os.getpid())
+
+
+def test_dry_run_warns_about_a_run_made_at_another_scale(tmp_path, capsys):
+    data = write_dataset(tmp_path / "tiny.npz", n=50)
+    run = tmp_path / "study" / "runs" / "bc__hopper-ER5__s0"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"total_updates": 10}))
+    (run / "policy.pt").write_text("")
+    RP.main(["--dry-run", "--variants", "BC", "--seeds", "0", "--dataset-file", f"hopper:ER5={data}", "--updates", "20",
+             "--out", str(tmp_path / "study")])
+    assert "warning: bc__hopper-ER5__s0 was made with --total-updates 10 (this study asks 20); it is kept at 10" \
+        in capsys.readouterr().out
+
+
+def test_ctrl_c_stops_the_children(tmp_path):
+    import signal
+    import time
+    data = write_dataset(tmp_path / "hopper.npz", n=600)
+    out = tmp_path / "study"
+    args = [sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), "--variants", "TD3+BC", "--seeds", "0",
+            "--dataset-file", f"hopper:ER5={data}", "--updates", "100000", "--eval-every", "50000", "--eval-episodes",
+            "1", "--save-every", "10", "--extra=--batch-size 32 --diag-size 20", "--out", str(out)]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    ckpt = out / "runs" / "td3bc__hopper-ER5__s0" / "checkpoint.pt"
+    deadline = time.time() + 45
+    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert ckpt.exists(), "no checkpoint within 45 s"
+    proc.send_signal(signal.SIGINT)
+    text, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, text
+    assert "interrupted: run the same command again to resume" in text
+    log = (out / "logs" / "td3bc__hopper-ER5__s0.log").read_text()
+    child = int(log.split("=== pid ", 1)[1].split()[0])
+    assert "stopped by reproduce.py (interrupted)" in log
+    assert not os.path.exists(f"/proc/{child}"), "the training process outlived the runner"
+    assert json.loads((out / "study.json").read_text())["runs"][0]["status"] == "interrupted"
+    assert not (out / ".lock").exists()
+    res = run_cli("reproduce.py", *args[2:], "--dry-run")
+    assert f"[resume] td3bc__hopper-ER5__s0: python td3bc_pp.py --resume {ckpt.parent}" in res.stdout
