@@ -13,9 +13,11 @@ Baselines are one flag away (docs/bear.md):
     BEAR-QL   ... --gp-lambda 0 --no-cr        +GP only  ... --no-cr     +CR only  ... --gp-lambda 0
 
 BEAR-QL follows the implementation the paper ran, rail-berkeley/d4rl_evaluations (rlkit's
-BEARTrainer); comments marked "rlkit" say where, "d3rlpy" and "original BEAR" where those differ.
-Equation numbers follow the paper's numbered equations in order of appearance: Eq. 5 is BEAR-QL,
-Eq. 10 the gradient penalty, Eq. 12 the min-max weight W, Eq. 13 BEAR-QL with constraint relaxation.
+BEARTrainer); comments marked "rlkit" say where, "d3rlpy" where that cross-check differs, and
+docs/bear.md lists every difference.
+Equation numbers count the paper's numbered equations in order of appearance (the Fisher-BRC one
+is unnumbered): Eq. 5 is BEAR-QL, Eq. 10 the gradient penalty (label euqation:gradient_penalty),
+Eq. 12 the min-max weight W, Eq. 13 BEAR-QL with constraint relaxation.
 """
 import argparse
 import csv
@@ -45,19 +47,23 @@ CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
               "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
               "diag/q_expert_mean", "diag/q_nonexpert_mean",
               "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert"]
-# What a checkpoint holds besides the step, the logs and the RNG state.
-CHECKPOINT_MODULES = ("actor", "critic", "critic_t", "vae", "opt_actor", "opt_critic", "opt_vae", "opt_alpha")
+CKPT_MODULES = ("actor", "critic", "critic_t", "vae", "opt_actor", "opt_critic", "opt_vae", "opt_alpha")  # nets + optimisers
 
 
 class UsageError(Exception):
     """A problem the user can fix; main() prints it as one line and exits with code 2."""
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    def error(self, message):  # argparse would print the usage block first; keep errors to one line
+        raise UsageError(f"{message}; see --help")
+
+
 # ----------------------------------------------------------------------------------------------
 # 1. Flags
 # ----------------------------------------------------------------------------------------------
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description="BEAR++ (BEAR-QL + gradient penalty + constraint relaxation)",
+    p = ArgumentParser(description="BEAR++ (BEAR-QL + gradient penalty + constraint relaxation)",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     g = p.add_argument_group("data and run")
     g.add_argument("--dataset", type=str, default=None, help="contaminated-v1 .npz (make_contaminated.py)")
@@ -84,7 +90,7 @@ def parse_args(argv=None):
                    help="target mixes mix*min + (1-mix)*max of the two target critics")
     g.add_argument("--mmd-samples", type=int, default=4, help="actor and VAE samples per state for the MMD")
     g.add_argument("--kernel", type=str, default=None, choices=["laplacian", "gaussian"],
-                   help="MMD kernel (default laplacian; --preset paper picks it per task)")
+                   help="MMD kernel; unset: laplacian, or by task with --preset paper")
     g.add_argument("--mmd-sigma", type=float, default=20.0, help="MMD kernel width sigma")
     g.add_argument("--epsilon", type=float, default=0.05, help="MMD threshold epsilon of Eq. 5 / Eq. 13")
     g.add_argument("--warmup-steps", type=int, default=40_000,
@@ -94,12 +100,15 @@ def parse_args(argv=None):
     g.add_argument("--normalize-states", action=argparse.BooleanOptionalAction, default=False,
                    help="normalise states with the dataset mean and std (rlkit's BEAR does not)")
     g = p.add_argument_group("BEAR++ (Gao et al. 2022)")
-    g.add_argument("--gp-lambda", type=float, default=None, help="lambda_GP of Eq. 10; 0 = no GP (default 1)")
+    g.add_argument("--gp-lambda", type=float, default=None,
+                   help="lambda_GP of Eq. 10; 0 = no GP; unset: 1, or Table 6 with --preset paper")
     g.add_argument("--gp-k", type=float, default=1.0, help="gradient-norm threshold k of Eq. 10")
     g.add_argument("--gp-every", type=int, default=5, help="GP every N critic updates (paper: N = 5)")
     g.add_argument("--gp-repeats", type=int, default=16, help="batch states repeated N times for GP")
     g.add_argument("--gp-actions", type=str, default="random", choices=["random", "policy", "dataset"],
                    help="GP actions: uniform in the action box (paper), pi(s), or the dataset action")
+    g.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=False,
+                   help="faster closed-form grad_a Q of the ReLU critic instead of double backward")
     g.add_argument("--cr", action=argparse.BooleanOptionalAction, default=True,
                    help="critic-weighted constraint relaxation of the MMD constraint (Eq. 13)")
     g.add_argument("--preset", type=str, default="none", choices=["none", "paper"],
@@ -340,18 +349,44 @@ def bear_target(critic_target, actor, r, s2, not_done, discount, n_samples, mix)
     return r + not_done * discount * (mix * torch.min(q1, q2) + (1 - mix) * torch.max(q1, q2)).max(1).values
 
 
-def gradient_penalty(critic, s, a, k):
-    """Eq. 10 without lambda_GP: mean over (s, a) of sum_i ReLU(||grad_a Q_i(s, a)||_2 - k)^2.
+def action_gradients(critic, s, a, closed_form=False):
+    """(grad_a Q1(s, a), grad_a Q2(s, a)), differentiable w.r.t. the critic's weights.
 
-    Both critics' action-gradients come from one backward pass: each critic gets its own leaf copy
-    of the actions. create_graph=True makes the penalty differentiable w.r.t. the critic's weights.
-    Returns (penalty, per-pair gradient norms of shape (2, B)) for logging.
+    Default: autograd with create_graph=True (double backward). Both critics' gradients come from
+    one backward pass, each critic getting its own leaf copy of the actions.
+    closed_form=True (--gp-closed-form): relu_mlp_input_grad, equal up to float rounding, faster.
     """
+    if closed_form:
+        return tuple(relu_mlp_input_grad(q, torch.cat([s, a], -1))[:, s.shape[1]:] for q in (critic.q1, critic.q2))
     a1 = a.detach().clone().requires_grad_(True)
     a2 = a.detach().clone().requires_grad_(True)
     q1, q2 = critic(s, a1, a2)
-    g1, g2 = torch.autograd.grad(q1.sum() + q2.sum(), (a1, a2), create_graph=True)
-    norms = torch.stack([g1.norm(dim=-1), g2.norm(dim=-1)])
+    return torch.autograd.grad(q1.sum() + q2.sum(), (a1, a2), create_graph=True)
+
+
+def relu_mlp_input_grad(net, x):
+    """Input gradient of a scalar ReLU MLP in closed form: W_0^T D_1 W_1^T D_2 ... W_L^T, with D_i
+    the diagonal 0/1 ReLU masks at x. The masks are piecewise constant (zero derivative), so the
+    result is differentiable w.r.t. the weights exactly as double backward makes it. It is cheaper:
+    no second pass through the forward graph, and the first product is taken with the constant
+    mask, (m_L * w_L) @ W_{L-1} = m_L @ (w_L^T * W_{L-1}), which needs no gradient w.r.t. m_L."""
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    masks = []
+    with torch.no_grad():
+        for layer in linears[:-1]:
+            x = layer(x)
+            masks.append(x > 0)
+            x = x.relu()
+    v = masks[-1].to(x.dtype) @ (linears[-1].weight.T * linears[-2].weight)
+    for layer, mask in zip(reversed(linears[:-2]), reversed(masks[:-1])):
+        v = (v * mask) @ layer.weight
+    return v
+
+
+def gradient_penalty(critic, s, a, k, closed_form=False):
+    """Eq. 10 without lambda_GP: mean over (s, a) of sum_i ReLU(||grad_a Q_i(s, a)||_2 - k)^2.
+    Returns (penalty, per-pair gradient norms of shape (2, B)) for logging."""
+    norms = torch.stack([g.norm(dim=-1) for g in action_gradients(critic, s, a, closed_form)])
     return F.relu(norms - k).pow(2).sum(0).mean(), norms.detach()
 
 
@@ -433,8 +468,8 @@ def update(it, batch, nets, log_alpha, opts, args, max_action, stats):
     accumulate(stats, "values/q_mean", (q1 + q2).mean() / 2)
     # + GP (Eq. 10), every gp_every critic updates
     if args.gp_lambda > 0 and it % args.gp_every == 0:
-        gp, norms = gradient_penalty(critic, *gp_actions(args.gp_actions, s, a, actor, args.gp_repeats,
-                                                         max_action), args.gp_k)
+        s_gp, a_gp = gp_actions(args.gp_actions, s, a, actor, args.gp_repeats, max_action)
+        gp, norms = gradient_penalty(critic, s_gp, a_gp, args.gp_k, args.gp_closed_form)
         critic_loss = critic_loss + args.gp_lambda * gp
         accumulate(stats, "losses/gp", gp)
         accumulate(stats, "gp/grad_norm_mean", norms.mean())
@@ -446,9 +481,10 @@ def update(it, batch, nets, log_alpha, opts, args, max_action, stats):
         w = cr_weights(behaviour_q(critic, s, beta_actions)) if args.cr else torch.ones_like(r)
     pi_actions, pi_u = actor.sample(s, args.mmd_samples)
     divergence = mmd(pi_u, beta_u, args.kernel, args.mmd_sigma)
-    constraint = w * divergence
+    weighted = w * divergence
+    constraint = weighted.mean()  # E[W MMD], held to epsilon
     alpha = log_alpha.exp().detach()
-    actor_loss = (alpha * (constraint - args.epsilon)).mean()
+    actor_loss = (alpha * (weighted - args.epsilon)).mean()
     if it > args.warmup_steps:  # warm-up: the constraint alone (rlkit, d3rlpy)
         actor_loss = actor_loss - torch.min(*critic(s, pi_actions[:, 0])).mean()
     opt_critic.zero_grad(set_to_none=True)
@@ -458,12 +494,12 @@ def update(it, batch, nets, log_alpha, opts, args, max_action, stats):
     opt_critic.step()
     opt_actor.step()
     # Lagrange multiplier, every step as in rlkit (d3rlpy leaves alpha fixed during warm-up)
-    lagrange_step(log_alpha, opt_alpha, constraint.mean(), args.epsilon)
+    lagrange_step(log_alpha, opt_alpha, constraint, args.epsilon)
     with torch.no_grad():
         torch._foreach_lerp_(list(critic_t.parameters()), list(critic.parameters()), args.tau)
     accumulate(stats, "losses/actor", actor_loss)
     accumulate(stats, "bear/mmd", divergence.mean())
-    accumulate(stats, "bear/mmd_weighted", constraint.mean())
+    accumulate(stats, "bear/mmd_weighted", constraint)
     accumulate(stats, "bear/alpha", alpha)
     accumulate(stats, "cr/weight_mean", w.mean())
 
@@ -648,18 +684,22 @@ def main(argv=None):
             torch.optim.Adam(vae.parameters(), lr=args.lr_vae),
             torch.optim.Adam([log_alpha], lr=args.lr_alpha))
     nets = (actor, critic, critic_t, vae)
-    modules = dict(zip(CHECKPOINT_MODULES, nets + opts))
+    modules = dict(zip(CKPT_MODULES, nets + opts))
 
     rows, q_history, start, stats = [], {"step": [], "expert": [], "nonexpert": []}, 0, {}
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
     if args.resume:
         if not os.path.isfile(ckpt_path):
             raise UsageError(f"'{run_dir}' has no checkpoint.pt yet; start it again without --resume")
-        ckpt = torch.load(ckpt_path, weights_only=True, map_location=device)
-        for key, module in modules.items():
-            module.load_state_dict(ckpt[key])
-        with torch.no_grad():
-            log_alpha.copy_(ckpt["log_alpha"])
+        try:
+            ckpt = torch.load(ckpt_path, weights_only=True, map_location=device)
+            for key, module in modules.items():
+                module.load_state_dict(ckpt[key])
+            with torch.no_grad():
+                log_alpha.copy_(ckpt["log_alpha"])
+        except Exception as e:
+            raise UsageError(f"cannot load '{ckpt_path}' ({type(e).__name__}: {e}); it is damaged or from "
+                             f"another version: start the run again without --resume")
         torch.set_rng_state(ckpt["rng_cpu"])
         if device.type == "cuda" and "rng_cuda" in ckpt:
             torch.cuda.set_rng_state(ckpt["rng_cuda"])
@@ -734,5 +774,5 @@ if __name__ == "__main__":
     try:
         sys.exit(main())
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # one line, even around a library's message
         sys.exit(2)

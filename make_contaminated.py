@@ -77,8 +77,13 @@ MEDIUM_EXPERT_SPLIT = 1_000_000
 DEFAULT_POLICY_NOISE = 0.1  # see docs/datasets.md, "Rollout noise"
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    def error(self, message):  # argparse would print the usage block first; keep errors to one line
+        raise UserError(f"{message}; see --help")
+
+
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+    p = ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="Sources: d4rl:PATH, d4rl-v0:NAME, minari:ID, npz:PATH, "
                                        "random:ENV_ID, policy:PATH (docs/datasets.md)")
@@ -786,8 +791,8 @@ def build(args):
 
 
 def main(argv=None):
-    args = parse_args(argv)
     try:
+        args = parse_args(argv)
         for flag, value in (("--size", args.size), ("--non-expert-size", args.non_expert_size)):
             if value is not None and value <= 0:
                 raise UserError(f"{flag} {value} is not a positive number of transitions; pass e.g. {flag} 1000000")

@@ -50,11 +50,16 @@ class UsageError(Exception):
     """A problem the user can fix; main() prints it as one line and exits with code 2."""
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    def error(self, message):  # argparse would print the usage block first; keep errors to one line
+        raise UsageError(f"{message}; see --help")
+
+
 # ----------------------------------------------------------------------------------------------
 # 1. Flags
 # ----------------------------------------------------------------------------------------------
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description="TD3BC++ (TD3+BC + gradient penalty + constraint relaxation)",
+    p = ArgumentParser(description="TD3BC++ (TD3+BC + gradient penalty + constraint relaxation)",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     g = p.add_argument_group("data and run")
     g.add_argument("--dataset", type=str, default=None, help="contaminated-v1 .npz (make_contaminated.py)")
@@ -161,7 +166,7 @@ def load_dataset(path):
     missing = [k for k in list(DATASET_KEYS) + ["metadata"] if k not in data]
     if missing:
         raise UsageError(f"'{path}' lacks the keys {missing}; see the dataset format in the README")
-    n = len(data["observations"])
+    n = len(data["observations"]) if data["observations"].ndim else 0
     for key, dtype in DATASET_KEYS.items():
         arr = data[key]
         if arr.dtype != dtype:
@@ -658,5 +663,5 @@ if __name__ == "__main__":
     try:
         sys.exit(main())
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # one line, even around a library's message
         sys.exit(2)

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -227,6 +226,11 @@ def fixed_noise(*size, generator=None, device=None, dtype=None, **_):
     return (1.5 * torch.sin(torch.arange(n, dtype=torch.get_default_dtype()) * 1.3 + 0.1 * n)).reshape(shape)
 
 
+def q(head, s, a):
+    """One critic head at (s, a), shape (B,)."""
+    return head(torch.cat([s, a], 1))[:, 0]
+
+
 def reference_step(actor, critic, critic_t, vae, log_alpha, batch, it, warmup, kernel, cr,
                    sigma=20.0, eps=0.05, gamma=0.99, tau=0.005, n_target=10, n_mmd=4):
     """BEAR-QL as REFERENCE.md and rlkit's BEARTrainer describe it, with the in-place bug fixed
@@ -249,19 +253,16 @@ def reference_step(actor, critic, critic_t, vae, log_alpha, batch, it, warmup, k
         noise, values = fixed_noise(B, n_target, A), []
         for j in range(n_target):
             a2 = torch.tanh(out[:, :A] + out[:, A:].clamp(-5, 2).exp() * noise[:, j])
-            q1t = critic_t.q1(torch.cat([s2, a2], 1))[:, 0]
-            q2t = critic_t.q2(torch.cat([s2, a2], 1))[:, 0]
+            q1t, q2t = q(critic_t.q1, s2, a2), q(critic_t.q2, s2, a2)
             values.append(0.75 * torch.minimum(q1t, q2t) + 0.25 * torch.maximum(q1t, q2t))
         y = r + nd * gamma * torch.stack(values, 1).max(1).values
-    l_q = ((critic.q1(torch.cat([s, a], 1))[:, 0] - y) ** 2).mean() + \
-        ((critic.q2(torch.cat([s, a], 1))[:, 0] - y) ** 2).mean()
+    l_q = ((q(critic.q1, s, a) - y) ** 2).mean() + ((q(critic.q2, s, a) - y) ** 2).mean()
     # Actor: MMD of 4 + 4 pre-tanh samples, per state
     with torch.no_grad():
         zb = fixed_noise(B, n_mmd, L).clamp(-0.5, 0.5)
         ub = torch.stack([vae.decoder(torch.cat([s, zb[:, j]], 1)) for j in range(n_mmd)], 1)
         if cr:  # W from the mean of both critics over the 4 behaviour samples, min-max over the batch
-            qb = torch.stack([(critic.q1(torch.cat([s, torch.tanh(ub[:, j])], 1))[:, 0] +
-                               critic.q2(torch.cat([s, torch.tanh(ub[:, j])], 1))[:, 0]) / 2
+            qb = torch.stack([(q(critic.q1, s, torch.tanh(ub[:, j])) + q(critic.q2, s, torch.tanh(ub[:, j]))) / 2
                               for j in range(n_mmd)], 1).mean(1)
             w = (qb - qb.min()) / (qb.max() - qb.min())
         else:
@@ -280,8 +281,7 @@ def reference_step(actor, critic, critic_t, vae, log_alpha, batch, it, warmup, k
     l_pi = (alpha * (w * mmd - eps)).mean()
     if it > warmup:
         a_pi = torch.tanh(u[:, 0])
-        l_pi = l_pi - torch.minimum(critic.q1(torch.cat([s, a_pi], 1))[:, 0],
-                                    critic.q2(torch.cat([s, a_pi], 1))[:, 0]).mean()
+        l_pi = l_pi - torch.minimum(q(critic.q1, s, a_pi), q(critic.q2, s, a_pi)).mean()
     g_q = torch.autograd.grad(l_q, list(critic.parameters()))
     g_pi = torch.autograd.grad(l_pi, list(actor.parameters()))
     for params, grads, opt in ((critic.parameters(), g_q, opt_q), (actor.parameters(), g_pi, opt_pi)):
@@ -376,6 +376,23 @@ def test_evaluate_picks_the_highest_q1_sample():
     assert env.action.tolist() == pytest.approx([0.7])
 
 
+@pytest.mark.parametrize("flags,env_id,expected", [
+    (["--preset", "paper"], "Hopper-v5", ("laplacian", 1.0)),
+    (["--preset", "paper"], "Walker2d-v5", ("laplacian", 1.0)),
+    (["--preset", "paper"], "HalfCheetah-v5", ("gaussian", 1.0)),
+    (["--preset", "paper"], "AdroitHandPen-v1", ("gaussian", 1.0)),
+    (["--preset", "paper"], "AdroitHandRelocate-v1", ("gaussian", 0.1)),
+    (["--preset", "paper", "--kernel", "gaussian", "--gp-lambda", "0"], "Hopper-v5", ("gaussian", 0.0)),
+    ([], "HalfCheetah-v5", ("laplacian", 1.0)),
+])
+def test_preset_paper_kernel_and_gp_lambda(flags, env_id, expected):
+    """REFERENCE.md kernels (laplacian hopper/walker2d, gaussian halfcheetah/Adroit), Table 6 lambda_GP;
+    explicit flags win."""
+    args = bear_pp.parse_args(flags)
+    bear_pp.resolve_preset(args, env_id)
+    assert (args.kernel, args.gp_lambda) == expected
+
+
 # ----------------------------------------------------------------------------------------------
 # Real runs (subprocess): files, determinism, resume, bad inputs
 # ----------------------------------------------------------------------------------------------
@@ -449,6 +466,11 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
     nan_obs = data["observations"].copy()
     nan_obs[5, 2] = np.nan
     np.savez(tmp_path / "nan.npz", **{**data, "observations": nan_obs})
+    damaged = tmp_path / "damaged"  # a run folder whose checkpoint is not a checkpoint
+    damaged.mkdir()
+    saved = vars(bear_pp.parse_args(["--dataset", "good.npz", "--run-name", "damaged"]))
+    (damaged / "config.json").write_text(json.dumps({**saved, "env_id": "Hopper-v5"}))
+    (damaged / "checkpoint.pt").write_bytes(b"not a checkpoint")
     cases = {"missing file": ["--dataset", "nope.npz"],
              "missing key": ["--dataset", "nokey.npz"],
              "NaN": ["--dataset", "nan.npz"],
@@ -458,14 +480,44 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
              "mix": ["--dataset", "good.npz", "--target-mix", "1.5"],
              "batch": ["--dataset", "good.npz", "--batch-size", "0"],
              "preset": ["--dataset", "good.npz", "--env-id", "Ant-v5", "--preset", "paper"],
-             "resume": ["--resume", "not-a-run"]}
+             "resume": ["--resume", "not-a-run"],
+             "damaged checkpoint": ["--resume", "damaged"]}
     procs = {name: start([*argv, "--runs-dir", "runs"], tmp_path) for name, argv in cases.items()}
     expected_words = {"missing file": "not found", "missing key": "terminals", "NaN": "NaN",
                       "dims vs env": "dim", "sigma": "--mmd-sigma", "epsilon": "--epsilon",
-                      "mix": "--target-mix", "batch": "--batch-size", "preset": "preset", "resume": "run folder"}
+                      "mix": "--target-mix", "batch": "--batch-size", "preset": "preset", "resume": "run folder",
+                      "damaged checkpoint": "cannot load"}
     for name, proc in procs.items():
         rc, out, err = finish(proc)
         lines = err.strip().splitlines()
         assert rc == 2, (name, err)
         assert len(lines) == 1 and lines[0].startswith("error: ") and expected_words[name] in lines[0], (name, err)
     assert not (tmp_path / "runs").exists()  # nothing half-written
+
+
+def test_closed_form_gp_gives_same_losses_over_100_updates(float64):
+    """--gp-closed-form (the fast path) against the default double backward. In float64: in float32 the
+    two differ by matmul rounding (~1e-7), which BEAR's sampled MMD and alpha compound to ~1e-5 by
+    update 100; the math is compared here, td3bc_pp's test shows float32 agreement for TD3BC++."""
+    losses = []
+    for closed in (False, True):
+        torch.manual_seed(5)
+        nets = (bear_pp.Actor(3, 2, 1.0), bear_pp.Critic(3, 2), bear_pp.Critic(3, 2), bear_pp.VAE(3, 2, 1.0))
+        log_alpha = nn.Parameter(torch.zeros(()))
+        opts = tuple(torch.optim.Adam(p, lr=1e-3) for p in
+                     (nets[0].parameters(), nets[1].parameters(), nets[3].parameters(), [log_alpha]))
+        args = bear_pp.parse_args(["--gp-every", "2", "--gp-repeats", "2", "--gp-k", "0.05", "--warmup-steps", "50",
+                                   *(["--gp-closed-form"] if closed else [])])
+        bear_pp.resolve_preset(args, "Hopper-v5")
+        g = torch.Generator().manual_seed(1)
+        out = []
+        for it in range(1, 101):
+            batch = (torch.randn(8, 3, generator=g), torch.rand(8, 2, generator=g) * 2 - 1,
+                     torch.randn(8, generator=g), torch.randn(8, 3, generator=g), torch.ones(8))
+            stats = {}
+            bear_pp.update(it, batch, nets, log_alpha, opts, args, 1.0, stats)
+            out.append([stats[k].item() for k in ("losses/critic", "losses/gp", "losses/actor") if k in stats])
+        losses.append(out)
+    assert sum(len(row) == 3 for row in losses[0]) == 50 and any(row[1] > 0 for row in losses[0] if len(row) == 3)
+    for row_a, row_b in zip(*losses):
+        assert np.allclose(row_a, row_b, rtol=1e-5, atol=1e-5)

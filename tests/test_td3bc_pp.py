@@ -338,12 +338,21 @@ def test_existing_run_dir_and_missing_resume(tmp_path, dataset):
         T.main([])
 
 
-def test_cli_error_is_one_line_exit_2(tmp_path):
-    p = subprocess.run([sys.executable, os.path.join(ROOT, "td3bc_pp.py"), "--dataset", str(tmp_path / "no.npz")],
+@pytest.mark.parametrize("flags", [["--dataset", "no.npz"], ["--batch-size", "abc"], ["--gp-actions", "other"]])
+def test_cli_error_is_one_line_exit_2(tmp_path, flags):
+    p = subprocess.run([sys.executable, os.path.join(ROOT, "td3bc_pp.py"), *flags],
                        capture_output=True, text=True, cwd=tmp_path)
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0 and p.stderr.startswith("error: ") and "Traceback" not in p.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_damaged_checkpoint_is_a_usage_error(dataset, tmp_path):
+    d = run(dataset, tmp_path, "c", "--total-updates", "20", "--eval-every", "20", "--save-every", "10")
+    with open(os.path.join(d, "checkpoint.pt"), "wb") as f:
+        f.write(b"garbage")
+    with pytest.raises(T.UsageError, match="cannot load"):
+        T.main(["--resume", d])
 
 
 # ---------------------------------------------------------------- fast path (--gp-closed-form)
