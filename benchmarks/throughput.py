@@ -47,12 +47,14 @@ def flops_per_update(mode, args):
         f += B * (actor + critic) * 3 / args.policy_freq      # actor loss through Q1
     else:
         vae_enc, vae_dec = macs([OBS + ACT, 750, 750, 2 * 2 * ACT]), macs([OBS + 2 * ACT, 750, 750, ACT])
-        gauss = macs([OBS, 256, 256, 2 * ACT])
+        gauss = macs([OBS, 256, 256, 2 * ACT])  # one actor pass per state gives all its samples
         f = B * (vae_enc + vae_dec) * 3                       # VAE forward + backward
-        f += 10 * B * (gauss + 2 * critic)                    # target: 10 samples at s'
+        f += B * gauss + 10 * B * 2 * critic                  # target: 10 samples at s'
         f += B * 2 * critic * 3                               # critic forward + backward
-        f += 4 * B * (gauss * 3 + vae_dec)                    # MMD: 4 actor samples, 4 VAE samples
-        f += B * (gauss + 2 * critic) * 3                     # actor loss through min(Q1, Q2)
+        f += 4 * B * vae_dec                                  # MMD: 4 behaviour samples per state
+        f += B * gauss * 3 + B * 2 * critic * 3               # actor loss: samples, min(Q1, Q2), backward
+        if args.cr:
+            f += 4 * B * 2 * critic                           # W: both critics at the 4 behaviour samples
     if args.gp_lambda > 0:
         pairs = B * (args.gp_repeats if args.gp_actions == "random" else 1)
         # Double backward: forward, input gradient (one forward's worth) and its backward (two),
@@ -90,17 +92,31 @@ def make_trainer(mode, device):
     data = (torch.randn(n, OBS, generator=g), torch.rand(n, ACT, generator=g) * 2 - 1,
             torch.randn(n, generator=g), torch.randn(n, OBS, generator=g), torch.ones(n))
     data = tuple(x.to(device) for x in data)
-    step = mod.make_benchmark_step(args, OBS, ACT, 1.0, device) if hasattr(mod, "make_benchmark_step") else None
-    if step is None:  # td3bc_pp: build exactly what main() builds
-        actor, critic = mod.Actor(OBS, ACT, 1.0).to(device), mod.Critic(OBS, ACT).to(device)
-        actor_t, critic_t = mod.Actor(OBS, ACT, 1.0).to(device), mod.Critic(OBS, ACT).to(device)
+    # Build exactly what each script's main() builds.
+    actor, critic = mod.Actor(OBS, ACT, 1.0).to(device), mod.Critic(OBS, ACT).to(device)
+    critic_t = mod.Critic(OBS, ACT).to(device)
+    critic_t.load_state_dict(critic.state_dict())
+    if name == "td3bc_pp":
+        actor_t = mod.Actor(OBS, ACT, 1.0).to(device)
         actor_t.load_state_dict(actor.state_dict())
-        critic_t.load_state_dict(critic.state_dict())
-        opts = (torch.optim.Adam(actor.parameters(), lr=3e-4), torch.optim.Adam(critic.parameters(), lr=3e-4))
         nets = (actor, critic, actor_t, critic_t)
+        opts = (torch.optim.Adam(actor.parameters(), lr=args.lr_actor),
+                torch.optim.Adam(critic.parameters(), lr=args.lr_critic))
 
         def step(it, batch, stats):
             mod.update(it, batch, nets, opts, args, 1.0, stats)
+    else:
+        vae = mod.VAE(OBS, ACT, 1.0).to(device)
+        log_alpha = torch.nn.Parameter(torch.zeros((), device=device))
+        nets = (actor, critic, critic_t, vae)
+        opts = (torch.optim.Adam(actor.parameters(), lr=args.lr_actor),
+                torch.optim.Adam(critic.parameters(), lr=args.lr_critic),
+                torch.optim.Adam(vae.parameters(), lr=args.lr_vae), torch.optim.Adam([log_alpha], lr=args.lr_alpha))
+        # time BEAR after its 40k warm-up steps (the actor loss then includes the Q term)
+        offset = args.warmup_steps
+
+        def step(it, batch, stats):
+            mod.update(it + offset, batch, nets, log_alpha, opts, args, 1.0, stats)
 
     def run(it0, k):
         stats = {}
