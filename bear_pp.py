@@ -47,7 +47,8 @@ CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
               "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
               "diag/q_expert_mean", "diag/q_nonexpert_mean",
               "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert"]
-CKPT_MODULES = ("actor", "critic", "critic_t", "vae", "opt_actor", "opt_critic", "opt_vae", "opt_alpha")  # nets + optimisers
+# nets + optimisers, in the order of the checkpoint
+CKPT_MODULES = ("actor", "critic", "critic_t", "vae", "opt_actor", "opt_critic", "opt_vae", "opt_alpha")
 
 
 class UsageError(Exception):

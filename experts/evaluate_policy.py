@@ -1,0 +1,72 @@
+"""Evaluate a policy.pt (README, "The policy.pt format") with and without rollout noise.
+
+    python experts/evaluate_policy.py experts/walker2d_expert.pt --episodes 10 --noise 0 0.1
+
+For each noise level (Gaussian std as a fraction of max_action, clipped to the action box, as
+`make_contaminated.py --policy-noise` rolls out), prints the return mean ± std over the episodes and
+the D4RL-normalised score, so one can check that a rolled-out dataset's returns stay close to the
+deterministic policy's. Episode i starts from env seed `--seed + i`.
+"""
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from train_expert import REF_SCORES, mlp  # noqa: E402
+
+
+def load(path):
+    pol = torch.load(path, weights_only=True)
+    if pol.get("format") != "policy-v1":
+        sys.exit(f"error: {path} is not a policy-v1 file")
+    out = pol["act_dim"] * (2 if pol["output"] == "tanh_gaussian" else 1)
+    net = mlp(pol["obs_dim"], out, tuple(pol["hidden"]))
+    net.load_state_dict(pol["actor"])
+    return pol, net
+
+
+def episode_returns(pol, net, episodes, noise, seed):
+    import gymnasium as gym
+    env = gym.make(pol["env_id"])
+    rng = np.random.default_rng(seed)
+    m, act_dim = pol["max_action"], pol["act_dim"]
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, ret = False, 0.0
+        while not done:
+            with torch.no_grad():
+                x = (torch.as_tensor(obs, dtype=torch.float32) - pol["obs_mean"]) / pol["obs_std"]
+                a = (m * torch.tanh(net(x)[:act_dim])).numpy()
+            if noise > 0:
+                a = np.clip(a + rng.normal(0, noise * m, act_dim), -m, m)
+            obs, r, term, trunc, _ = env.step(a.astype(np.float32))
+            ret += float(r)
+            done = term or trunc
+        returns.append(ret)
+    return np.array(returns)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("policy", type=str)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.1])
+    p.add_argument("--seed", type=int, default=10_000)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    pol, net = load(args.policy)
+    lo, hi = REF_SCORES[pol["env_id"].split("-")[0].lower()]
+    for noise in args.noise:
+        r = episode_returns(pol, net, args.episodes, noise, args.seed)
+        print(json.dumps({"policy": args.policy, "env_id": pol["env_id"], "noise": noise, "episodes": args.episodes,
+                          "return_mean": round(float(r.mean()), 1), "return_std": round(float(r.std()), 1),
+                          "normalized": round(100 * (float(r.mean()) - lo) / (hi - lo), 1)}))
+
+
+if __name__ == "__main__":
+    main()
