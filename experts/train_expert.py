@@ -55,6 +55,8 @@ def parse_args(argv=None):
     p.add_argument("--run-dir", type=str, default=None)
     p.add_argument("--resume", type=str, default=None, help="RUN_DIR of an interrupted run")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--refill-steps", type=int, default=25_000,
+                   help="on --resume without buffer.npz: policy steps collected before updates restart")
     p.add_argument("--pick-medium", type=str, default=None,
                    help="RUN_DIR: copy the snapshot closest to 1/3 of the best return to --out")
     p.add_argument("--pick-expert", type=str, default=None,
@@ -167,7 +169,7 @@ def main(argv=None):
     buf = {"s": np.zeros((cap, obs_dim), np.float32), "a": np.zeros((cap, act_dim), np.float32),
            "r": np.zeros((cap, 1), np.float32), "s2": np.zeros((cap, obs_dim), np.float32),
            "nd": np.zeros((cap, 1), np.float32)}
-    step, episode = 0, 0
+    step, episode, size, refill_until = 0, 0, 0, 0  # size: transitions in the buffer
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
     if args.resume and os.path.exists(ckpt_path):
         ck = torch.load(ckpt_path, weights_only=True)
@@ -175,9 +177,15 @@ def main(argv=None):
                      (opt_a, "opt_a"), (opt_c, "opt_c")):
             m.load_state_dict(ck[k])
         step, episode = ck["step"], ck["episode"]
-        with np.load(os.path.join(run_dir, "buffer.npz"), allow_pickle=False) as z:
-            for k in buf:
-                buf[k][:step] = z[k][:step]
+        buffer_path = os.path.join(run_dir, "buffer.npz")
+        if os.path.exists(buffer_path):
+            with np.load(buffer_path, allow_pickle=False) as z:
+                size = min(len(z["s"]), cap)
+                for k in buf:
+                    buf[k][:size] = z[k][:size]
+        else:  # e.g. a committed checkpoint on a new machine: refill with the current policy first
+            refill_until = step + args.refill_steps
+            print(f"no buffer.npz: collecting {args.refill_steps} steps with the current policy before updating")
         rng = np.random.default_rng(args.seed + step)
         torch.manual_seed(args.seed + step)
         print(f"resumed at step {step}")
@@ -196,16 +204,16 @@ def main(argv=None):
                 a = max_action * torch.tanh(actor(torch.as_tensor(obs, dtype=torch.float32))).numpy()
             a = np.clip(a + rng.normal(0, args.expl_noise * max_action, act_dim), -max_action, max_action)
         obs2, r, term, trunc, _ = env.step(a)
-        buf["s"][step], buf["a"][step], buf["r"][step] = obs, a, r
-        buf["s2"][step], buf["nd"][step] = obs2, 0.0 if term else 1.0
+        buf["s"][size], buf["a"][size], buf["r"][size] = obs, a, r
+        buf["s2"][size], buf["nd"][size] = obs2, 0.0 if term else 1.0
         obs = obs2
-        step += 1
+        step, size = step + 1, min(size + 1, cap - 1)
         if term or trunc:
             episode += 1
             obs, _ = env.reset(seed=args.seed + episode)
 
-        if step >= args.start_steps:
-            idx = torch.from_numpy(rng.integers(0, step, args.batch_size))
+        if step >= max(args.start_steps, refill_until):
+            idx = torch.from_numpy(rng.integers(0, size, args.batch_size))
             s, a_b, r_b, s2, nd = (torch.from_numpy(buf[k])[idx] for k in ("s", "a", "r", "s2", "nd"))
             with torch.no_grad():
                 noise = (torch.randn_like(a_b) * args.policy_noise * max_action).clamp(
@@ -243,7 +251,7 @@ def main(argv=None):
                             os.path.join(run_dir, "snapshots", f"policy_{step}.pt"))
         if step % args.save_every == 0 or step == args.total_steps:
             tmp = os.path.join(run_dir, "buffer.tmp.npz")
-            np.savez(tmp, **{k: v[:step] for k, v in buf.items()})
+            np.savez(tmp, **{k: v[:size] for k, v in buf.items()})
             os.replace(tmp, os.path.join(run_dir, "buffer.npz"))
             atomic_save({"actor": actor.state_dict(), "critic": critic.state_dict(),
                          "actor_t": actor_t.state_dict(), "critic_t": critic_t.state_dict(),

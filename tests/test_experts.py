@@ -1,0 +1,50 @@
+"""The bundled behaviour policies (experts/*.pt) and the local datasets rolled out from them."""
+import glob
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "experts"))
+import make_contaminated as M  # noqa: E402
+from evaluate_policy import episode_returns, load  # noqa: E402
+
+POLICIES = sorted(glob.glob(os.path.join(ROOT, "experts", "*_*.pt")))
+
+
+def test_policies_are_bundled():
+    names = {os.path.basename(p) for p in POLICIES}
+    assert any(n.endswith("_expert.pt") for n in names) and any(n.endswith("_medium.pt") for n in names)
+
+
+@pytest.mark.parametrize("path", POLICIES, ids=os.path.basename)
+def test_policy_loads_weights_only_and_runs_an_episode(path):
+    pol = torch.load(path, weights_only=True)
+    assert pol["format"] == "policy-v1" and pol["output"] == "tanh"
+    task, role = os.path.basename(path)[:-3].split("_")
+    assert M.TASKS[task].env_id == pol["env_id"] and pol["role"] == role
+    pol, net = load(path)
+    ret = episode_returns(pol, net, episodes=1, noise=0.0, seed=10_000)
+    # the committed figure (experts/README.md) came from the same deterministic rollout code
+    assert np.isfinite(ret).all()
+    assert abs(ret[0] - pol["eval_return_mean"]) < 3 * pol["eval_return_std"] + 0.1 * abs(pol["eval_return_mean"]) + 50
+
+
+def test_local_dataset_from_bundled_expert(tmp_path):
+    experts = [p for p in POLICIES if p.endswith("_expert.pt")]
+    task = os.path.basename(experts[0]).split("_")[0]
+    out = tmp_path / "er3.npz"
+    assert M.main(["--paper", task, "ER3", "--local", "--size", "3000", "--out", str(out)]) == 0
+    with np.load(out, allow_pickle=False) as z:
+        meta = json.loads(str(z["metadata"]))
+        assert meta["counts"] == {"total": 3000, "expert": 2100, "non_expert": 900}
+        assert z["is_expert"][:2100].all() and not z["is_expert"][2100:].any()
+        assert z["timeouts"][2099] or z["terminals"][2099]  # the cut where the sources meet
+        expert_r, random_r = z["rewards"][:2100].mean(), z["rewards"][2100:].mean()
+    # a clearly higher average reward in the expert part than in the random part
+    assert expert_r > random_r + 1.0, (expert_r, random_r)
