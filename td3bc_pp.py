@@ -559,7 +559,8 @@ def main(argv=None):
     # TD3+BC state normalisation with the training data's mean and std (+1e-3)
     obs = torch.as_tensor(train["observations"], device=device)
     obs_mean = obs.mean(0) if args.normalize_states else torch.zeros(obs.shape[1], device=device)
-    obs_std = obs.std(0) + 1e-3 if args.normalize_states else torch.ones(obs.shape[1], device=device)
+    obs_std = (obs.std(0, correction=0) + 1e-3  # population std, as numpy's in the TD3+BC reference
+               if args.normalize_states else torch.ones(obs.shape[1], device=device))
     norm = lambda x: (torch.as_tensor(x, device=device) - obs_mean) / obs_std  # noqa: E731
     # The whole dataset lives on the device; indices are drawn there too.
     S, S2 = norm(train["observations"]), norm(train["next_observations"])

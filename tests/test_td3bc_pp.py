@@ -384,3 +384,11 @@ def test_closed_form_gp_gives_same_losses_over_100_updates():
     assert any(len(row) == 3 for row in losses[0]) and losses[0][-1][0] > 0
     for row_a, row_b in zip(*losses):
         assert np.allclose(row_a, row_b, rtol=1e-5, atol=1e-5)
+
+
+def test_state_normalisation_is_td3bc_s(dataset, tmp_path):
+    d = run(dataset, tmp_path, "norm", "--total-updates", "10", "--eval-every", "10", "--diag-size", "0")
+    pol = torch.load(os.path.join(d, "policy.pt"), weights_only=True)
+    obs = np.load(dataset, allow_pickle=False)["observations"]
+    assert np.allclose(pol["obs_mean"].numpy(), obs.mean(0), atol=1e-5)
+    assert np.allclose(pol["obs_std"].numpy(), obs.std(0) + 1e-3, atol=1e-5)  # numpy: population std
