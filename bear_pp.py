@@ -96,7 +96,7 @@ def parse_args(argv=None):
     g.add_argument("--epsilon", type=float, default=0.05, help="MMD threshold epsilon of Eq. 5 / Eq. 13")
     g.add_argument("--warmup-steps", type=int, default=40_000,
                    help="first N updates train the actor on the MMD constraint only")
-    g.add_argument("--eval-samples", type=int, default=10,
+    g.add_argument("--eval-samples", type=int, default=100,
                    help="evaluation acts with the highest-Q1 of N actor samples; 0: max_action*tanh(mean)")
     g.add_argument("--normalize-states", action=argparse.BooleanOptionalAction, default=False,
                    help="normalise states with the dataset mean and std (rlkit's BEAR does not)")
@@ -234,8 +234,9 @@ def check_env(env, data):
         raise UsageError(f"dataset actions have dim {act_dim} but {env.spec.id} has "
                          f"{env.action_space.shape}; pass the matching --env-id")
     high = env.action_space.high
-    if not np.allclose(env.action_space.low, -high):
-        raise UsageError(f"{env.spec.id} has an asymmetric action box; this script assumes [-h, h]")
+    if not (np.allclose(env.action_space.low, -high) and np.allclose(high, high[0])):
+        raise UsageError(f"{env.spec.id}'s action box is not [-h, h] with one h for every dimension, "
+                         f"which this script assumes (max_action * tanh); rescale the env's actions")
     if np.abs(data["actions"]).max() > high.max() + 1e-4:
         raise UsageError(f"dataset actions reach {np.abs(data['actions']).max():.3f}, outside the action "
                          f"bound {high.max()} of {env.spec.id}; clip them with np.clip")
@@ -702,9 +703,9 @@ def main(argv=None):
         except Exception as e:
             raise UsageError(f"cannot load '{ckpt_path}' ({type(e).__name__}: {e}); it is damaged or from "
                              f"another version: start the run again without --resume")
-        torch.set_rng_state(ckpt["rng_cpu"])
+        torch.set_rng_state(ckpt["rng_cpu"].cpu())  # map_location moved it
         if device.type == "cuda" and "rng_cuda" in ckpt:
-            torch.cuda.set_rng_state(ckpt["rng_cuda"])
+            torch.cuda.set_rng_state(ckpt["rng_cuda"].cpu())
         start, stats = ckpt["step"], ckpt["stats"]
         rows = json.loads(ckpt["rows"])
         q_history = {k: list(v) for k, v in json.loads(ckpt["q_history"]).items()}

@@ -112,12 +112,13 @@ def parse_args(argv=None):
 
 
 def check_flags(args):
-    positive = ["total_updates", "batch_size", "policy_freq", "gp_every", "gp_repeats", "eval_every", "threads"]
+    positive = ["total_updates", "batch_size", "policy_freq", "gp_every", "gp_repeats", "eval_every", "threads",
+                "eval_episodes"]
     for name in positive:
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     non_negative = ["alpha", "gp_lambda", "gp_k", "policy_noise", "noise_clip", "lr_actor", "lr_critic",
-                    "eval_episodes", "save_every", "diag_size"]
+                    "save_every", "diag_size"]
     for name in non_negative:
         value = getattr(args, name)
         if value is not None and not (value >= 0 and math.isfinite(value)):
@@ -218,8 +219,9 @@ def check_env(env, data):
         raise UsageError(f"dataset actions have dim {act_dim} but {env.spec.id} has "
                          f"{env.action_space.shape}; pass the matching --env-id")
     high = env.action_space.high
-    if not np.allclose(env.action_space.low, -high):
-        raise UsageError(f"{env.spec.id} has an asymmetric action box; this script assumes [-h, h]")
+    if not (np.allclose(env.action_space.low, -high) and np.allclose(high, high[0])):
+        raise UsageError(f"{env.spec.id}'s action box is not [-h, h] with one h for every dimension, "
+                         f"which this script assumes (max_action * tanh); rescale the env's actions")
     if np.abs(data["actions"]).max() > high.max() + 1e-4:
         raise UsageError(f"dataset actions reach {np.abs(data['actions']).max():.3f}, outside the action "
                          f"bound {high.max()} of {env.spec.id}; clip them with np.clip")
@@ -422,8 +424,6 @@ def read_stats(stats):
 # ----------------------------------------------------------------------------------------------
 def evaluate(actor, env, episodes, seed, obs_mean, obs_std, device):
     """Deterministic episodes; episode i of every evaluation starts from env seed `seed + i`."""
-    if episodes == 0:
-        return float("nan"), float("nan")
     returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
@@ -591,9 +591,9 @@ def main(argv=None):
         except Exception as e:
             raise UsageError(f"cannot load '{ckpt_path}' ({type(e).__name__}: {e}); it is damaged or from "
                              f"another version: start the run again without --resume")
-        torch.set_rng_state(ckpt["rng_cpu"])
+        torch.set_rng_state(ckpt["rng_cpu"].cpu())  # map_location moved it
         if device.type == "cuda" and "rng_cuda" in ckpt:
-            torch.cuda.set_rng_state(ckpt["rng_cuda"])
+            torch.cuda.set_rng_state(ckpt["rng_cuda"].cpu())
         start, stats = ckpt["step"], ckpt["stats"]
         rows = json.loads(ckpt["rows"])
         q_history = {k: list(v) for k, v in json.loads(ckpt["q_history"]).items()}

@@ -298,7 +298,8 @@ def bad(tmp_path, dataset, *flags, match):
 @pytest.mark.parametrize("flags,match", [
     (["--batch-size", "0"], "batch-size"), (["--tau", "2"], "tau"), (["--gp-lambda", "-1"], "gp-lambda"),
     (["--discount", "1"], "discount"), (["--top-percent", "0"], "top-percent"), (["--gp-every", "0"], "gp-every"),
-    (["--alpha", "nan"], "alpha"), (["--env-id", "NoSuchEnv-v9"], "cannot make env"),
+    (["--alpha", "nan"], "alpha"), (["--eval-episodes", "0"], "eval-episodes"),
+    (["--env-id", "NoSuchEnv-v9"], "cannot make env"),
     (["--env-id", "Walker2d-v5"], "dim"),
 ])
 def test_bad_flags(tmp_path, dataset, flags, match):
