@@ -75,7 +75,8 @@ def parse_args(argv=None):
     g.add_argument("--diag-size", type=int, default=1000,
                    help="held-out expert and non-expert transitions each, for the diag/ metrics")
     g = p.add_argument_group("TD3+BC (Fujimoto & Gu 2021)")
-    g.add_argument("--total-updates", type=int, default=1_000_000)
+    g.add_argument("--total-updates", type=int, default=None,
+                   help="default 1,000,000 (paper); with --resume: continue the run up to N updates")
     g.add_argument("--batch-size", type=int, default=256)
     g.add_argument("--discount", type=float, default=0.99)
     g.add_argument("--tau", type=float, default=0.005)
@@ -522,11 +523,15 @@ def setup_run(args):
                              f"printed by the run you want to continue")
         with open(config_path) as f:
             saved = json.load(f)
+        if args.total_updates is not None and args.total_updates != saved["total_updates"]:
+            saved["total_updates"] = args.total_updates  # continue to another length; remember it
+            atomic_write(config_path, lambda p: write_text(p, json.dumps(saved, indent=2)))
         saved.update(resume=args.resume, device=args.device)
         args = argparse.Namespace(**saved)
         return args, args.resume
     if args.dataset is None:
         raise UsageError("--dataset PATH is required (or --resume RUN_DIR); build one with make_contaminated.py")
+    args.total_updates = 1_000_000 if args.total_updates is None else args.total_updates
     return args, None
 
 
@@ -641,7 +646,7 @@ def main(argv=None):
                   f"critic {row.get('losses/critic', float('nan')):8.3f}  gp {row.get('losses/gp', 0):.4f}  "
                   f"|grad_a Q| {row.get('gp/grad_norm_mean', float('nan')):.3f}  SPS {sps:.0f}", flush=True)
 
-        if args.save_every and (it % args.save_every == 0) and it < args.total_updates:
+        if args.save_every and (it % args.save_every == 0 or it == args.total_updates):  # end too: extendable
             ckpt = {"step": it, "rows": json.dumps(rows), "q_history": json.dumps(q_history), "stats": stats,
                     "rng_cpu": torch.get_rng_state(),
                     **{key: m.state_dict() for key, m in zip(CKPT_MODULES, nets + opts)}}

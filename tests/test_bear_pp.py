@@ -447,12 +447,14 @@ def test_short_run_files_determinism_and_resume(tmp_path):
     assert action.abs().max() <= 1.0
     # Same seed twice: the same progress.csv
     assert (a / "progress.csv").read_text() == (tmp_path / "runs" / "b" / "progress.csv").read_text()
-    # Resume from the checkpoint written at update 20 of run a: the same rows as the uninterrupted run
+    # A run stopped at its checkpoint at update 20, resumed to 40: the same rows as the uninterrupted run
+    i = RUN_FLAGS.index("--total-updates")
+    short = RUN_FLAGS[:i] + ["--total-updates", "20"] + RUN_FLAGS[i + 2:]
+    rc, out, err = finish(start(["--dataset", "d.npz", "--run-name", "c", *short], tmp_path))
+    assert rc == 0, err
     c = tmp_path / "runs" / "c"
-    shutil.copytree(a, c)
-    for name in ("progress.csv", "policy.pt", "q_values.npz"):
-        (c / name).unlink()
-    rc, out, err = finish(start(["--resume", str(c)], tmp_path))
+    (c / "progress.csv").write_text("damaged")  # rebuilt from the checkpoint's rows
+    rc, out, err = finish(start(["--resume", str(c), "--total-updates", "40"], tmp_path))
     assert rc == 0, err
     assert "resumed" in out
     assert read_rows(c / "progress.csv") == rows

@@ -270,9 +270,28 @@ def test_short_real_run_writes_outputs_and_is_reproducible(dataset, tmp_path):
     assert act.shape == (4, 3) and act.abs().max() <= 1
     q = np.load(os.path.join(a, "q_values.npz"), allow_pickle=False)
     assert q["q_expert"].shape[0] == 2 and q["q_nonexpert"].shape[0] == 2
-    # same seed twice: identical CSV; resume from the checkpoint at 100: identical later rows
+    # same seed twice: identical CSV
     b = run(dataset, tmp_path, "b", *flags)
     assert open(os.path.join(a, "progress.csv")).read() == open(os.path.join(b, "progress.csv")).read()
+
+
+def test_interrupted_run_resumes_to_the_same_rows(dataset, tmp_path, monkeypatch):
+    flags = ["--total-updates", "200", "--eval-every", "100", "--save-every", "100", "--seed", "3"]
+    a = run(dataset, tmp_path, "a", *flags)
+    evaluate, calls = T.evaluate, []
+
+    def interrupted(*args, **kwargs):  # Ctrl-C during the second evaluation, after the checkpoint at 100
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return evaluate(*args, **kwargs)
+    monkeypatch.setattr(T, "evaluate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run(dataset, tmp_path, "b", *flags)
+    monkeypatch.setattr(T, "evaluate", evaluate)
+    b = os.path.join(str(tmp_path), "b")
+    assert [r["step"] for r in read_csv(os.path.join(b, "progress.csv"))] == ["100"]
+    assert not os.path.exists(os.path.join(b, "policy.pt"))
     with open(os.path.join(b, "progress.csv"), "w") as f:
         f.write("damaged")  # the resumed run must rebuild its rows from the checkpoint
     assert T.main(["--resume", b]) == 0
@@ -393,3 +412,12 @@ def test_state_normalisation_is_td3bc_s(dataset, tmp_path):
     obs = np.load(dataset, allow_pickle=False)["observations"]
     assert np.allclose(pol["obs_mean"].numpy(), obs.mean(0), atol=1e-5)
     assert np.allclose(pol["obs_std"].numpy(), obs.std(0) + 1e-3, atol=1e-5)  # numpy: population std
+
+
+def test_resume_with_more_updates_extends_a_finished_run(dataset, tmp_path):
+    flags = ["--eval-every", "50", "--save-every", "50", "--seed", "4"]
+    full = run(dataset, tmp_path, "full", "--total-updates", "100", *flags)
+    short = run(dataset, tmp_path, "short", "--total-updates", "50", *flags)
+    assert T.main(["--resume", short, "--total-updates", "100"]) == 0
+    assert open(os.path.join(full, "progress.csv")).read() == open(os.path.join(short, "progress.csv")).read()
+    assert json.load(open(os.path.join(short, "config.json")))["total_updates"] == 100
