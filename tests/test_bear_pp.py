@@ -471,7 +471,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
     damaged = tmp_path / "damaged"  # a run folder whose checkpoint is not a checkpoint
     damaged.mkdir()
     saved = vars(bear_pp.parse_args(["--dataset", "good.npz", "--run-name", "damaged"]))
-    (damaged / "config.json").write_text(json.dumps({**saved, "env_id": "Hopper-v5"}))
+    (damaged / "config.json").write_text(json.dumps({**saved, "env_id": "Hopper-v5", "total_updates": 100}))
     (damaged / "checkpoint.pt").write_bytes(b"not a checkpoint")
     cases = {"missing file": ["--dataset", "nope.npz"],
              "missing key": ["--dataset", "nokey.npz"],

@@ -213,7 +213,8 @@ def test_study_runs_end_to_end(tiny_study):
     again = run_cli("reproduce.py", *args)
     assert again.returncode == 0 and "2 skipped (finished)" in again.stdout and "started" not in again.stdout
 
-    # an interrupted run (checkpoint at update 10, no policy.pt) is resumed, with the same result
+    # a run without policy.pt (as if interrupted after its last checkpoint, at update 20) is resumed,
+    # with the same result
     run = out / "runs" / "td3bc__hopper-ER5__s0"
     before = (run / "progress.csv").read_text()
     os.remove(run / "policy.pt")
@@ -221,7 +222,7 @@ def test_study_runs_end_to_end(tiny_study):
     assert resumed.returncode == 0, resumed.stdout
     assert "1 finished, 1 skipped (finished)" in resumed.stdout
     log = (out / "logs" / "td3bc__hopper-ER5__s0.log").read_text()
-    assert f"python td3bc_pp.py --resume {run}" in log and "resumed" in log and "at update 10" in log
+    assert f"python td3bc_pp.py --resume {run}" in log and "resumed" in log and "at update 20" in log
     assert (run / "policy.pt").exists() and (run / "progress.csv").read_text() == before
 
 
