@@ -21,9 +21,11 @@ Layout of the study folder --out:
     runs/<variant>__<task>-<setting>__s<seed>/  one trainer run folder (config.json, progress.csv, ...)
     logs/<run>.log, logs/build__<task>-<setting>.log   stdout and stderr of every process
 
-Rerunning the same command continues the study: a run with policy.pt is finished and skipped, a run
-with checkpoint.pt but no policy.pt is continued with `--resume`, a run folder interrupted before its
-first checkpoint is cleared and started again. Ctrl-C stops all children (SIGINT, then SIGTERM).
+Rerunning the same command continues the study: a finished run (policy.pt) is skipped, a run with
+checkpoint.pt but not finished is continued with `--resume`, a run folder interrupted before its
+first checkpoint is cleared and started again. Rerunning with a larger --updates extends finished runs
+from their last checkpoint (`--resume RUN --total-updates N`; the rows already written stay as they
+are); a run made longer than --updates is kept at its own length, with a warning. Ctrl-C stops all children (SIGINT, then SIGTERM).
 A failed run is listed at the end with its log; the exit code is then 1.
 """
 import argparse
@@ -108,6 +110,7 @@ class Run:
     log: str
     command: list  # a fresh start
     resume_command: list
+    updates: int = 0  # the study's --updates for this run
 
 
 # ----------------------------------------------------------------------------------------------
@@ -238,24 +241,37 @@ def build_commands(variants, datasets, seeds, scale, out, extra=(), extra_td3bc=
                 run_dir = cmd_path(os.path.join(runs_dir, name))
                 resume = ["python", v.script, "--resume", run_dir] + (["--device", device] if device else [])
                 runs.append(Run(name, slug, ds.task, ds.setting, seed, ds.path, run_dir,
-                                cmd_path(os.path.join(logs_dir, name + ".log")), cmd, resume))
+                                cmd_path(os.path.join(logs_dir, name + ".log")), cmd, resume, scale.updates))
     return runs
 
 
-def run_state(run_dir):
-    """'done' (policy.pt: skip), 'resume' (checkpoint.pt, no policy.pt), 'restart' (a folder that
-    stopped before its first checkpoint: cleared, then a fresh start) or 'fresh' (no folder)."""
+def run_state(run_dir, updates=None):
+    """'done' (policy.pt and every update the run was asked for: skip), 'extend' (finished or
+    checkpointed with fewer --total-updates than `updates`: continued to `updates`), 'resume'
+    (checkpoint.pt, not finished), 'restart' (a folder that stopped before its first checkpoint:
+    cleared, then a fresh start) or 'fresh' (no folder). A run made with more updates than asked is
+    kept at its own length (scale_warnings says so)."""
     run_dir = abs_path(run_dir)
+    has_ckpt = os.path.isfile(os.path.join(run_dir, "checkpoint.pt"))
+    made = saved_updates(run_dir)
+    if has_ckpt and updates is not None and made is not None and made < updates:
+        return "extend"
     if os.path.isfile(os.path.join(run_dir, "policy.pt")):
-        return "done"
-    if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+        last = last_update(run_dir)
+        # policy.pt is rewritten at the end of a run; an extension stopped half-way still holds the
+        # shorter run's policy.pt, with progress.csv short of the new length.
+        if not has_ckpt or made is None or last is None or last >= made:
+            return "done"
+    if has_ckpt:
         return "resume"
     return "restart" if os.path.isdir(run_dir) else "fresh"
 
 
 def next_command(run):
     """(state, argv or None): what to run now for this run."""
-    state = run_state(run.run_dir)
+    state = run_state(run.run_dir, run.updates or None)
+    if state == "extend":
+        return state, run.resume_command + ["--total-updates", str(run.updates)]
     return state, {"done": None, "resume": run.resume_command}.get(state, run.command)
 
 
@@ -276,13 +292,22 @@ def saved_updates(run_dir):
     try:
         with open(os.path.join(abs_path(run_dir), "config.json")) as f:
             return json.load(f).get("total_updates")
-    except (OSError, ValueError):
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def last_update(run_dir):
+    """The update of the last row of the run's progress.csv (None when there is none)."""
+    try:
+        with open(os.path.join(abs_path(run_dir), "progress.csv")) as f:
+            return int(f.read().strip().splitlines()[-1].split(",")[0])
+    except (OSError, IndexError, ValueError):
         return None
 
 
 def scale_warnings(plan, scale):
-    """Finished or resumable runs made with another --total-updates than this study asks for: the
-    trainer keeps a run's saved flags, so they stay at their own scale (said, not hidden)."""
+    """Runs made with more --total-updates than this study asks for stay at their own length (the
+    trainer keeps a run's saved flags; said, not hidden). Shorter ones are extended, not warned about."""
     out = []
     for run, state, _ in plan:
         made = saved_updates(run.run_dir) if state in ("done", "resume") else None
@@ -295,12 +320,8 @@ def scale_warnings(plan, scale):
 
 def progress_text(run_dir):
     """'(update 15000/100000)' from the run's progress.csv and config.json, '' when unknown."""
-    try:
-        with open(os.path.join(abs_path(run_dir), "progress.csv")) as f:
-            last = f.read().strip().splitlines()[-1].split(",")[0]
-        return f"(update {int(last)}/{saved_updates(run_dir) or '?'})"
-    except (OSError, IndexError, ValueError):
-        return ""
+    last = last_update(run_dir)
+    return "" if last is None else f"(update {last}/{saved_updates(run_dir) or '?'})"
 
 
 def last_line(log):
@@ -582,9 +603,10 @@ def main(argv=None):
     by_name = {run.name: run for run in runs}
     builds = [d for d in datasets if d.build and not os.path.isfile(abs_path(d.path))]
     plan = [(run, *next_command(run)) for run in runs]
-    n_state = {k: sum(1 for _, s, _ in plan if s == k) for k in ("fresh", "restart", "resume", "done")}
+    n_state = {k: sum(1 for _, s, _ in plan if s == k) for k in ("fresh", "restart", "resume", "extend", "done")}
     print(f"study {cmd_path(out)}: {len(args.variants)} variant(s) x {len(datasets)} dataset(s) x "
           f"{len(args.seeds)} seed(s) = {len(runs)} runs ({n_state['done']} finished, {n_state['resume']} to resume, "
+          f"{n_state['extend']} to extend to {scale.updates} updates, "
           f"{n_state['fresh'] + n_state['restart']} to start); {len(builds)} dataset(s) to build; {args.jobs} job(s)")
     if args.dry_run:
         for d in datasets:
@@ -690,7 +712,7 @@ def _run_study(args, argv, out, scale, datasets, runs, by_name, builds, plan):
             res = results.get(key, {"status": "not started (interrupted)"})
             records[key].update(res)
             if res.get("status") == "ok":
-                done = run_state(by_name[key].run_dir) == "done"
+                done = run_state(by_name[key].run_dir, by_name[key].updates) == "done"
                 records[key]["status"] = "finished" if done else "failed (exit 0 but no policy.pt)"
     save()
 

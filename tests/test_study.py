@@ -135,6 +135,24 @@ def test_skip_resume_restart(tmp_path):
     assert RP.next_command(run) == ("resume", ["python", "td3bc_pp.py", "--resume", run.run_dir])
     open(os.path.join(run.run_dir, "policy.pt"), "w").close()
     assert RP.next_command(run) == ("done", None)
+    # made shorter than this study asks: extended from its last checkpoint
+    with open(os.path.join(run.run_dir, "config.json"), "w") as f:
+        json.dump({"total_updates": run.updates // 2}, f)
+    with open(os.path.join(run.run_dir, "progress.csv"), "w") as f:
+        f.write(f"step,score\n{run.updates // 2},1.0\n")
+    assert RP.next_command(run) == ("extend", ["python", "td3bc_pp.py", "--resume", run.run_dir,
+                                               "--total-updates", str(run.updates)])
+    # an extension stopped half-way: config says the new length, progress.csv and policy.pt the old
+    with open(os.path.join(run.run_dir, "config.json"), "w") as f:
+        json.dump({"total_updates": run.updates}, f)
+    assert RP.next_command(run) == ("resume", ["python", "td3bc_pp.py", "--resume", run.run_dir])
+    with open(os.path.join(run.run_dir, "progress.csv"), "a") as f:
+        f.write(f"{run.updates},2.0\n")
+    assert RP.next_command(run) == ("done", None)
+    # made longer than asked: kept at its own length
+    with open(os.path.join(run.run_dir, "config.json"), "w") as f:
+        json.dump({"total_updates": run.updates * 2}, f)
+    assert RP.next_command(run)[0] == "resume"
     # a folder with files the runner does not know is left alone
     other = tmp_path / "runs" / "x"
     other.mkdir(parents=True)
@@ -158,7 +176,7 @@ def test_dry_run_prints_plan_and_writes_nothing(tmp_path, capsys):
                   "--updates", "40", "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0
-    assert "6 runs (1 finished, 1 to resume, 4 to start); 1 dataset(s) to build" in text
+    assert "6 runs (1 finished, 1 to resume, 0 to extend to 40 updates, 4 to start); 1 dataset(s) to build" in text
     assert (f"build  python make_contaminated.py --paper walker2d ER3 --local --size 777 --out "
             f"{tmp_path / 'data' / 'walker2d-ER3-777.npz'}") in text
     assert f"dataset hopper-ER5: exists {data}" in text
@@ -224,6 +242,25 @@ def test_study_runs_end_to_end(tiny_study):
     log = (out / "logs" / "td3bc__hopper-ER5__s0.log").read_text()
     assert f"python td3bc_pp.py --resume {run}" in log and "resumed" in log and "at update 20" in log
     assert (run / "policy.pt").exists() and (run / "progress.csv").read_text() == before
+
+
+def test_a_larger_updates_extends_finished_runs(tmp_path):
+    data = write_dataset(tmp_path / "hopper.npz", n=600)
+    out = tmp_path / "study"
+    args = ["--variants", "TD3+BC", "--dataset-file", f"hopper:ER5={data}", "--jobs", "1", *TINY, "--out", str(out)]
+    assert run_cli("reproduce.py", *args).returncode == 0
+    run = out / "runs" / "td3bc__hopper-ER5__s0"
+    short = (run / "progress.csv").read_text()
+    longer = [a if a != "20" else "30" for a in args]  # --updates 20 -> 30
+    res = run_cli("reproduce.py", *longer)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "1 to extend to 30 updates" in res.stdout and "1 finished" in res.stdout
+    assert f"python td3bc_pp.py --resume {run} --total-updates 30" in (out / "logs" / "td3bc__hopper-ER5__s0.log").read_text()
+    assert [r["step"] for r in RR.read_progress(str(run / "progress.csv"))] == [10, 20, 30]
+    assert (run / "progress.csv").read_text().startswith(short)  # the rows already written stay
+    assert json.loads((run / "config.json").read_text())["total_updates"] == 30
+    again = run_cli("reproduce.py", *longer)
+    assert again.returncode == 0 and "1 skipped (finished)" in again.stdout
 
 
 def test_report_of_the_tiny_study(tiny_study):
