@@ -564,8 +564,9 @@ def command_lines(manifest, rows):
 
 
 def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scores=None, hist_row=None,
-                 plots=True):
-    """Write the markdown report (and the plots); returns (markdown text, [png paths], notes)."""
+                 plots=True, preamble=None):
+    """Write the markdown report (and the plots); returns (markdown text, [png paths], notes).
+    preamble: markdown put before the report (a results page's own text), separated by a rule."""
     study = os.path.abspath(study)
     md_path = os.path.abspath(md_path or os.path.join(study, "report.md"))
     plot_dir = os.path.abspath(plot_dir or os.path.join(study, "plots"))
@@ -638,6 +639,8 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
             md.append(f"{DASH} (no data to plot)")
     md += ["", "## Commands", "", *command_lines(manifest, rows), ""]
     text = "\n".join(md)
+    if preamble:
+        text = preamble.rstrip() + "\n\n---\n\n" + text
     os.makedirs(os.path.dirname(md_path), exist_ok=True)
     tmp = f"{md_path}.{os.getpid()}.tmp"
     with open(tmp, "w") as f:
@@ -653,6 +656,8 @@ def parse_args(argv=None):
     p.add_argument("--md", type=str, default=None, help="markdown output (default STUDY/report.md)")
     p.add_argument("--plots", type=str, default=None, help="folder for the PNGs (default STUDY/plots)")
     p.add_argument("--no-plots", action="store_true", help="write the tables only")
+    p.add_argument("--preamble", type=str, default=None, metavar="FILE",
+                   help="markdown file put before the report (e.g. a results page's discussion)")
     p.add_argument("--expert-score", action="append", default=[], metavar="TASK=SCORE",
                    help="the expert score the verdicts compare with (default: from the expert policy file or data)")
     p.add_argument("--hist-setting", type=str, default=None, metavar="TASK:SETTING",
@@ -679,8 +684,15 @@ def main(argv=None):
     if args.hist_setting:
         task, setting, _ = R.parse_dataset(args.hist_setting)
         hist = (task, setting)
+    preamble = None
+    if args.preamble:
+        try:
+            with open(args.preamble) as f:
+                preamble = f.read()
+        except OSError as e:
+            raise R.UsageError(f"cannot read --preamble {args.preamble} ({e.strerror}); pass a markdown file")
     text, pngs, notes = build_report(args.study, args.final_evals, args.md, args.plots, overrides, hist,
-                                     plots=not args.no_plots)
+                                     plots=not args.no_plots, preamble=preamble)
     for n in notes:
         print(f"note: {n}", file=sys.stderr)
     md_path = args.md or os.path.join(args.study, "report.md")

@@ -392,6 +392,16 @@ def test_report_plots(hand_study, tmp_path):
     assert "](../figs/qhist_walker2d-ER5.png)" in md and "](../figs/curves_walker2d-ER7.png)" in md
 
 
+def test_report_preamble(hand_study, tmp_path):
+    pre, md_path = tmp_path / "pre.md", tmp_path / "page.md"
+    pre.write_text("# Results\n\nWhat we saw.\n")
+    res = run_cli("report.py", str(hand_study), "--no-plots", "--preamble", str(pre), "--md", str(md_path))
+    assert res.returncode == 0, res.stderr
+    assert md_path.read_text().startswith("# Results\n\nWhat we saw.\n\n---\n\n# Study report")
+    bad = run_cli("report.py", str(hand_study), "--preamble", str(tmp_path / "nope.md"), "--md", str(md_path))
+    assert bad.returncode == 2 and "cannot read --preamble" in bad.stderr and len(bad.stderr.splitlines()) == 1
+
+
 # ---------------------------------------------------------------- the expert score
 def test_expert_score_from_dataset_episodes(tmp_path):
     # episodes: expert, 3 steps, terminates (return 3); expert, 4 steps, time limit (8); expert, 2 steps,
