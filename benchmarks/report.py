@@ -1,10 +1,15 @@
 """Report of a benchmarks/reproduce.py study: Table 1 in the paper's form, peaks, verdicts, plots.
 
-    python benchmarks/report.py STUDY [--final-evals K] [--md PATH] [--plots DIR]
+    python benchmarks/report.py STUDY [STUDY ...] [--final-evals K] [--md PATH] [--plots DIR]
+    python benchmarks/report.py STUDY --export DIR
 
 Reads STUDY/runs/<variant>__<task>-<setting>__s<seed>/{progress.csv, config.json, q_values.npz} and
 STUDY/study.json (the manifest reproduce.py writes; without it the report still works, but cannot
-state the commands or the hardware) and writes a markdown report (default STUDY/report.md):
+state the commands or the hardware) and writes a markdown report (default STUDY/report.md). Several
+study folders (e.g. one per machine or per working session, each with other seeds or settings) make
+one report; a run name found in two of them is an error. `--export DIR` copies a study's small files
+(study.json; each run's config.json, progress.csv, q_values.npz, policy.pt; no checkpoints, logs or
+datasets) into DIR, a study folder of its own that this report reads and that is small enough to commit.
 
 - Table 1: D4RL normalised score, mean ± std over the final K evaluations of every seed (default
   K = 10, or all a run has if fewer), pooled over the seeds: the std is the population std of those
@@ -25,6 +30,7 @@ import json
 import math
 import os
 import re
+import shutil
 import sys
 import time
 
@@ -518,19 +524,24 @@ def hardware_lines(manifest):
             f"- {hw.get('jobs') or DASH} runs in parallel, {hw.get('threads_per_run') or DASH} torch thread each"]
 
 
-def timing_lines(manifest):
+def _run_folder(study, rec):
+    """A manifest run's folder, found inside its study folder (so that a moved or exported study works)."""
+    return os.path.join(study, "runs", rec.get("name") or os.path.basename(rec.get("run_dir", "")))
+
+
+def timing_lines(study, manifest):
     """Wall clock per finished run, by variant, from study.json (summed over the invocations that ran
     it; a resumed run also counts the updates it redid since its last checkpoint)."""
     by = {}
     for r in (manifest or {}).get("runs", []):
-        if r.get("wall_s_total") and os.path.isfile(os.path.join(R.abs_path(r["run_dir"]), "policy.pt")):
+        if r.get("wall_s_total") and os.path.isfile(os.path.join(_run_folder(study, r), "policy.pt")):
             by.setdefault(r["variant"], []).append(r)
     out = []
     for slug in (s for s in R.VARIANTS if s in by):
         walls = [r["wall_s_total"] for r in by[slug]]
         ups = []
         for r in by[slug]:
-            cfg = read_json(os.path.join(R.abs_path(r["run_dir"]), "config.json")) or {}
+            cfg = read_json(os.path.join(_run_folder(study, r), "config.json")) or {}
             if cfg.get("total_updates"):
                 ups.append(cfg["total_updates"] / r["wall_s_total"])
         mean = sum(walls) / len(walls)
@@ -563,20 +574,55 @@ def command_lines(manifest, rows):
     return out
 
 
+def load_studies(studies):
+    """[(study folder, manifest or None)], all runs, notes. A run name in two studies is an error."""
+    folders, runs, notes, seen = [], [], [], {}
+    for study in studies:
+        study = os.path.abspath(study)
+        if study in (f for f, _ in folders):
+            continue
+        found, skipped = load_runs(study)
+        notes += [f"ignored folder {R.cmd_path(os.path.join(study, 'runs', n))} "
+                  f"(not a <variant>__<task>-<setting>__s<seed> run)" for n in skipped]
+        for r in found:
+            if r.name in seen:
+                raise R.UsageError(f"run {r.name} is in both {R.cmd_path(seen[r.name])} and {R.cmd_path(study)}; "
+                                   f"pass each run once (remove or rename one of them)")
+            seen[r.name] = study
+        folders.append((study, read_json(os.path.join(study, "study.json"))))
+        runs += found
+    return folders, runs, notes
+
+
+def _in_study(run, study):
+    return os.path.dirname(os.path.dirname(run.path)) == study
+
+
+def per_study(folders, lines):
+    """lines(study, manifest) for each study; with several, each block is headed by its folder."""
+    if len(folders) == 1:
+        return lines(*folders[0])
+    out = []
+    for study, manifest in folders:
+        out += [f"**{R.cmd_path(study)}**", "", *lines(study, manifest), ""]
+    return out
+
+
 def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scores=None, hist_row=None,
                  plots=True, preamble=None):
     """Write the markdown report (and the plots); returns (markdown text, [png paths], notes).
+    study: a study folder, or a list of them (one report over all their runs).
     preamble: markdown put before the report (a results page's own text), separated by a rule."""
-    study = os.path.abspath(study)
-    md_path = os.path.abspath(md_path or os.path.join(study, "report.md"))
-    plot_dir = os.path.abspath(plot_dir or os.path.join(study, "plots"))
-    manifest = read_json(os.path.join(study, "study.json"))
-    runs, skipped = load_runs(study)
-    notes = [f"ignored folder {n} (not a <variant>__<task>-<setting>__s<seed> run)" for n in skipped]
+    studies = [study] if isinstance(study, (str, os.PathLike)) else list(study)
+    folders, runs, notes = load_studies(studies)
+    first = folders[0][0]
+    md_path = os.path.abspath(md_path or os.path.join(first, "report.md"))
+    plot_dir = os.path.abspath(plot_dir or os.path.join(first, "plots"))
+    manifests = [m for _, m in folders if m]
 
-    variants = [v["slug"] for v in (manifest or {}).get("variants", []) if v.get("slug") in R.VARIANTS]
+    variants = [v["slug"] for m in manifests for v in m.get("variants", []) if v.get("slug") in R.VARIANTS]
     variants = [s for s in R.VARIANTS if s in set(variants) | {r.variant for r in runs}]
-    row_set = {(d["task"], d["setting"]) for d in (manifest or {}).get("datasets", [])}
+    row_set = {(d["task"], d["setting"]) for m in manifests for d in m.get("datasets", [])}
     row_set |= {(r.task, r.setting) for r in runs}
     rows = sorted(row_set, key=lambda r: (task_key(r[0]), setting_key(r[1])))
     cells_by_row, experts = {}, {}
@@ -585,18 +631,25 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
                              for s in variants if any((r.task, r.setting, r.variant) == (*row, s) for r in runs)}
         experts[row] = expert_reference(row[0], [r for r in runs if (r.task, r.setting) == row], expert_scores or {})
 
+    def study_rows(study, manifest):
+        have = {(d["task"], d["setting"]) for d in (manifest or {}).get("datasets", [])}
+        have |= {(r.task, r.setting) for r in runs if _in_study(r, study)}
+        return [r for r in rows if r in have]
+
+    names_of = " ".join(R.cmd_path(f) for f, _ in folders)
     names = [R.VARIANTS[s].name for s in variants]
-    md = [f"# Study report: {R.cmd_path(study)}", "",
+    md = [f"# Study report: {', '.join(R.cmd_path(f) for f, _ in folders)}", "",
           "Reproduction of Gao et al. (2022), *Robust Offline RL with Gradient Penalty and Constraint Relaxation*, "
           "Table 1 and Figures 3–6, on this study's datasets. Written by `python benchmarks/report.py "
-          f"{R.cmd_path(study)} --final-evals {final_evals}` on {time.strftime('%Y-%m-%d %H:%M')}.", "",
-          "## Scale", "", *scale_lines(manifest, runs),
+          f"{names_of} --final-evals {final_evals}` on {time.strftime('%Y-%m-%d %H:%M')}.", "",
+          "## Scale", "", *per_study(folders, lambda f, m: scale_lines(m, [r for r in runs if _in_study(r, f)])),
           "- score: D4RL normalised score 100·(R − min)/(max − min); mean ± std over the final "
           f"K = {final_evals} "
           "evaluations of every seed (all of a run's evaluations where it has fewer), pooled over the seeds; std = "
           "population std of those evaluation scores, each the mean over that evaluation's episodes (the paper pools "
           "the final 10 evaluations × 10 episodes × 5 seeds at 1M updates)", "",
-          "## Hardware and timings", "", *hardware_lines(manifest), *timing_lines(manifest), ""]
+          "## Hardware and timings", "",
+          *per_study(folders, lambda f, m: [*hardware_lines(m), *timing_lines(f, m)]), ""]
     md += ["## Table 1: normalised score", "",
            table(["Task", "Setting", *names], [[t, s, *(fmt_score(cells_by_row[(t, s)].get(v)) for v in variants)]
                                                for t, s in rows]), "",
@@ -626,7 +679,7 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
         md.append("Plots not requested.")
     elif not have_matplotlib():
         msg = ("Plots not drawn: matplotlib is not installed. `pip install matplotlib`, then run "
-               f"`python benchmarks/report.py {R.cmd_path(study)}` again.")
+               f"`python benchmarks/report.py {names_of}` again.")
         md.append(msg)
         notes.append(msg)
     else:
@@ -637,7 +690,7 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
             pngs.append(path)
         if not made:
             md.append(f"{DASH} (no data to plot)")
-    md += ["", "## Commands", "", *command_lines(manifest, rows), ""]
+    md += ["", "## Commands", "", *per_study(folders, lambda f, m: command_lines(m, study_rows(f, m))), ""]
     text = "\n".join(md)
     if preamble:
         text = preamble.rstrip() + "\n\n---\n\n" + text
@@ -649,9 +702,47 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
     return text, pngs, notes
 
 
+EXPORT_FILES = ("config.json", "progress.csv", "q_values.npz", "policy.pt")
+
+
+def export_study(study, dest):
+    """Copy study.json and each run's EXPORT_FILES into dest (which must not exist yet, or be empty):
+    a study folder of its own, without the checkpoints, logs and datasets. Returns the bytes copied."""
+    study, dest = os.path.abspath(study), os.path.abspath(dest)
+    if os.path.exists(dest) and (not os.path.isdir(dest) or os.listdir(dest)):
+        raise R.UsageError(f"--export {R.cmd_path(dest)} exists and is not empty; pass a new folder or remove it")
+    runs, _ = load_runs(study)
+    if not runs:
+        raise R.UsageError(f"no runs in {R.cmd_path(study)}; pass the --out of benchmarks/reproduce.py")
+    tmp = f"{dest}.{os.getpid()}.tmp"  # copied whole, then renamed: no half-written export
+    shutil.rmtree(tmp, ignore_errors=True)
+    size = 0
+    try:
+        for run in runs:
+            os.makedirs(os.path.join(tmp, "runs", run.name))
+            for name in EXPORT_FILES:
+                src = os.path.join(run.path, name)
+                if os.path.isfile(src):
+                    shutil.copy2(src, os.path.join(tmp, "runs", run.name, name))
+                    size += os.path.getsize(src)
+        if os.path.isfile(os.path.join(study, "study.json")):
+            shutil.copy2(os.path.join(study, "study.json"), os.path.join(tmp, "study.json"))
+            size += os.path.getsize(os.path.join(study, "study.json"))
+        if os.path.isdir(dest):
+            os.rmdir(dest)
+        os.makedirs(os.path.dirname(dest), exist_ok=True)
+        os.replace(tmp, dest)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return size
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("study", help="the study folder (reproduce.py --out)")
+    p.add_argument("study", nargs="+", help="the study folder(s) (reproduce.py --out); several make one report")
+    p.add_argument("--export", type=str, default=None, metavar="DIR",
+                   help="copy the study's small files (no checkpoints, logs, datasets) into DIR, e.g. to commit "
+                        "it, and write no report")
     p.add_argument("--final-evals", type=int, default=10, help="K: final evaluations per seed in the score")
     p.add_argument("--md", type=str, default=None, help="markdown output (default STUDY/report.md)")
     p.add_argument("--plots", type=str, default=None, help="folder for the PNGs (default STUDY/plots)")
@@ -669,8 +760,15 @@ def main(argv=None):
     args = parse_args(argv)
     if args.final_evals < 1:
         raise R.UsageError(f"--final-evals must be >= 1, got {args.final_evals}")
-    if not os.path.isdir(args.study):
-        raise R.UsageError(f"no study folder {args.study}; pass the --out of benchmarks/reproduce.py")
+    for study in args.study:
+        if not os.path.isdir(study):
+            raise R.UsageError(f"no study folder {study}; pass the --out of benchmarks/reproduce.py")
+    if args.export:
+        if len(args.study) != 1:
+            raise R.UsageError("--export copies one study folder; pass one")
+        size = export_study(args.study[0], args.export)
+        print(f"exported {args.study[0]} to {args.export} ({size / 1e6:.1f} MB)")
+        return 0
     overrides = {}
     for item in args.expert_score:
         task, sep, value = item.partition("=")
@@ -695,7 +793,7 @@ def main(argv=None):
                                      plots=not args.no_plots, preamble=preamble)
     for n in notes:
         print(f"note: {n}", file=sys.stderr)
-    md_path = args.md or os.path.join(args.study, "report.md")
+    md_path = args.md or os.path.join(args.study[0], "report.md")
     print(f"wrote {md_path}" + (f" and {len(pngs)} plot(s) in {os.path.dirname(pngs[0])}" if pngs else ""))
     return 0
 

@@ -293,6 +293,48 @@ def test_failed_run_is_reported(tmp_path):
     assert json.loads((out / "study.json").read_text())["runs"][0]["status"] == "failed"
 
 
+def test_export_is_a_small_study_the_report_reads(tiny_study, tmp_path):
+    out, _, res = tiny_study
+    assert res.returncode == 0
+    dest = tmp_path / "committed" / "study-a"
+    exp = run_cli("report.py", str(out), "--export", str(dest))
+    assert exp.returncode == 0, exp.stderr
+    assert sorted(os.listdir(dest)) == ["runs", "study.json"]
+    for name in ("td3bc__hopper-ER5__s0", "td3bc_pp__hopper-ER5__s0"):
+        assert sorted(os.listdir(dest / "runs" / name)) == sorted(RR.EXPORT_FILES)  # no checkpoint.pt
+        assert (dest / "runs" / name / "progress.csv").read_bytes() == (out / "runs" / name / "progress.csv").read_bytes()
+    a, _, _ = RR.build_report(str(out), plots=False, md_path=str(tmp_path / "a.md"))
+    b, _, _ = RR.build_report(str(dest), plots=False, md_path=str(tmp_path / "b.md"))
+    table_of = lambda md: md.split("## Table 1", 1)[1].split("## Figures", 1)[0]  # noqa: E731
+    assert table_of(a) == table_of(b)
+    timing = [ln for ln in b.splitlines() if "finished run(s)" in ln]  # found inside the moved folder
+    assert len(timing) == 2, b
+    again = run_cli("report.py", str(out), "--export", str(dest))
+    assert again.returncode == 2 and "exists and is not empty" in again.stderr and len(again.stderr.splitlines()) == 1
+    assert not list((tmp_path / "committed").glob("*.tmp"))
+
+
+def test_report_over_several_studies(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_run(a, "td3bc__walker2d-ER5__s0", [20, 80, 10, 20, 30])
+    write_run(b, "td3bc__walker2d-ER5__s1", [40, 50, 20])
+    write_run(b, "td3bc_pp__walker2d-ER7__s0", [60, 70])
+    md, _, _ = RR.build_report([str(a), str(b)], final_evals=3, plots=False, md_path=str(tmp_path / "r.md"))
+    pooled = [10, 20, 30, 40, 50, 20]  # the final 3 of each seed, from both studies
+    mean = sum(pooled) / 6
+    std = (sum((v - mean) ** 2 for v in pooled) / 6) ** 0.5
+    t1 = section_rows(md, "Table 1")
+    assert t1[("walker2d", "ER5")] == [f"{mean:.1f} ± {std:.1f}", "—"]
+    assert t1[("walker2d", "ER7")] == ["—", "65.0 ± 5.0"]
+    assert section_rows(md, "Runs found")[("walker2d", "ER5")][0] == "2 · 3k–5k"  # seed 1 has 3 evaluations
+    assert f"**{a}**" in md and f"**{b}**" in md  # the per-study sections say which folder they are about
+    write_run(tmp_path / "c", "td3bc__walker2d-ER5__s0", [1, 2])
+    with pytest.raises(RP.UsageError, match="is in both"):
+        RR.build_report([str(a), str(tmp_path / "c")], plots=False)
+    res = run_cli("report.py", str(a), str(tmp_path / "c"), "--no-plots")
+    assert res.returncode == 2 and "is in both" in res.stderr and len(res.stderr.splitlines()) == 1
+
+
 # ---------------------------------------------------------------- report on hand-written runs
 CSV_HEAD = ["step", "eval/normalized_score", "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert",
             "gp/grad_norm_mean", "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
