@@ -109,9 +109,9 @@ def parse_args(argv=None):
                    help="N for a generated (random:/policy:) expert source (default %(default)s)")
     p.add_argument("--non-expert-size", type=int, default=None,
                    help="transitions rolled out for a generated non-expert source (default: as many as needed)")
-    p.add_argument("--policy-noise", type=float, default=DEFAULT_POLICY_NOISE,
+    p.add_argument("--policy-noise", type=float, default=None,
                    help="std of the Gaussian action noise of policy: rollouts, as a fraction of max_action "
-                        "(default %(default)s)")
+                        f"(default: the policy file's rollout_noise, else {DEFAULT_POLICY_NOISE})")
     p.add_argument("--non-expert-part", type=str, choices=("first", "last"), default=None,
                    help="take the first or last n non-expert transitions (default: last for cloned data)")
     p.add_argument("--medium-expert-split", type=int, default=MEDIUM_EXPERT_SPLIT,
@@ -435,7 +435,8 @@ def load_policy(path):
         mean = np.asarray(p["obs_mean"], np.float32).reshape(obs_dim)
         std = np.asarray(p["obs_std"], np.float32).reshape(obs_dim)
         header = {"env_id": str(p["env_id"]), "obs_dim": obs_dim, "act_dim": act_dim,
-                  "max_action": float(p["max_action"]), "algo": str(p.get("algo")), "output": p["output"]}
+                  "max_action": float(p["max_action"]), "algo": str(p.get("algo")), "output": p["output"],
+                  "rollout_noise": float(p.get("rollout_noise", DEFAULT_POLICY_NOISE))}
     except (KeyError, ValueError, TypeError, RuntimeError) as e:
         raise UserError(f"{path} is a broken policy-v1 file ({one_line(e)}); write it again")
     # One rollout step = one env step + this small numpy forward (a torch call per step costs ~5x more).
@@ -493,7 +494,7 @@ def rollout(env_id, size, seed, policy=None, noise=0.0, max_action=1.0, label="r
     return closed(d), {"episodes": episodes}
 
 
-def load_source(spec, role="expert", *, size=1_000_000, seed=0, task=None, policy_noise=DEFAULT_POLICY_NOISE,
+def load_source(spec, role="expert", *, size=1_000_000, seed=0, task=None, policy_noise=None,
                 d4rl_mirror=None, medium_expert_split=MEDIUM_EXPERT_SPLIT):
     """One source SRC = `d4rl:PATH`, `d4rl-v0:NAME`, `minari:ID`, `npz:PATH`, `random:ENV_ID` or
     `policy:PATH`, as a Source (arrays of the format + its metadata entry)."""
@@ -519,6 +520,9 @@ def load_source(spec, role="expert", *, size=1_000_000, seed=0, task=None, polic
         file = rest
         header, act = load_policy(rest)
         env_id = header.pop("env_id")
+        # A policy file may name the noise it keeps its return under (rollout_noise; bundled Hopper: 0.05).
+        file_noise = header.pop("rollout_noise")
+        policy_noise = file_noise if policy_noise is None else policy_noise
         data, extra = rollout(env_id, size, seed, act, policy_noise, header["max_action"], f"{role} {spec}")
         if data["observations"].shape[1] != header["obs_dim"] or data["actions"].shape[1] != header["act_dim"]:
             raise UserError(f"{rest} is for obs/act dims {header['obs_dim']}/{header['act_dim']} but "
@@ -651,6 +655,8 @@ def stats_table(rows, non_expert_name="Non-expert"):
 
 def recipe(args):
     """(expert spec, non-expert spec, mode, ratio, part, setting name, task) from the flags."""
+    if args.policy_noise is not None and not args.policy_noise >= 0:
+        raise UserError(f"--policy-noise must be >= 0 (a std), got {args.policy_noise}")
     if args.paper:
         if args.expert or args.non_expert or args.setting or args.ratio is not None:
             raise UserError("--paper sets the sources and the setting; drop --expert/--non-expert/--setting/--ratio")

@@ -63,6 +63,9 @@ def parse_args(argv=None):
                    help="RUN_DIR: copy the best-evaluated snapshot to --out")
     p.add_argument("--out", type=str, default=None)
     p.add_argument("--medium-fraction", type=float, default=1 / 3)
+    p.add_argument("--rollout-noise", type=float, default=None,
+                   help="with --pick-*: store it in the file as make_contaminated.py's default --policy-noise "
+                        "for this policy (else that default is 0.1)")
     return p.parse_args(argv)
 
 
@@ -123,7 +126,7 @@ def normalized(env_id, ret):
     return 100.0 * (ret - lo) / (hi - lo)
 
 
-def pick(run_dir, out, medium_fraction=None):
+def pick(run_dir, out, medium_fraction=None, rollout_noise=None):
     rows = list(csv.DictReader(open(os.path.join(run_dir, "progress.csv"))))
     rows = [r for r in rows if os.path.exists(os.path.join(run_dir, "snapshots", f"policy_{int(r['step'])}.pt"))]
     best = max(rows, key=lambda r: float(r["return_mean"]))
@@ -135,6 +138,8 @@ def pick(run_dir, out, medium_fraction=None):
     src = os.path.join(run_dir, "snapshots", f"policy_{int(chosen['step'])}.pt")
     obj = torch.load(src, weights_only=True)
     obj["role"] = "expert" if medium_fraction is None else "medium"
+    if rollout_noise is not None:  # make_contaminated.py's default --policy-noise for this file
+        obj["rollout_noise"] = float(rollout_noise)
     atomic_save(obj, out)
     print(f"{out}: step {chosen['step']} return {float(chosen['return_mean']):.1f} "
           f"± {float(chosen['return_std']):.1f} normalized {float(chosen['normalized']):.1f}")
@@ -145,8 +150,10 @@ def main(argv=None):
     if args.pick_medium or args.pick_expert:
         if not args.out:
             sys.exit("error: --pick-medium/--pick-expert need --out PATH")
+        if args.rollout_noise is not None and not args.rollout_noise >= 0:
+            sys.exit(f"error: --rollout-noise must be >= 0 (a std), got {args.rollout_noise}")
         pick(args.pick_medium or args.pick_expert, args.out,
-             args.medium_fraction if args.pick_medium else None)
+             args.medium_fraction if args.pick_medium else None, args.rollout_noise)
         return
     import gymnasium as gym
     torch.set_num_threads(args.threads)

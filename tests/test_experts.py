@@ -48,3 +48,21 @@ def test_local_dataset_from_bundled_expert(tmp_path):
         expert_r, random_r = z["rewards"][:2100].mean(), z["rewards"][2100:].mean()
     # a clearly higher average reward in the expert part than in the random part
     assert expert_r > random_r + 1.0, (expert_r, random_r)
+
+
+def test_rollout_noise_from_the_policy_file(tmp_path, capsys):
+    # The bundled Hopper policies carry rollout_noise 0.05 (experts/README.md: at 0.1 they lose ~25 %
+    # of their return); make_contaminated.py uses it unless --policy-noise says otherwise.
+    path = os.path.join(ROOT, "experts", "hopper_expert.pt")
+    assert torch.load(path, weights_only=True)["rollout_noise"] == 0.05
+    out = tmp_path / "h.npz"
+    assert M.main(["--paper", "hopper", "ER3", "--local", "--size", "600", "--out", str(out)]) == 0
+    with np.load(out, allow_pickle=False) as z:
+        assert json.loads(str(z["metadata"]))["sources"][0]["policy_noise"] == 0.05
+    assert M.main(["--paper", "hopper", "ER3", "--local", "--size", "600", "--policy-noise", "0.1",
+                   "--out", str(out), "--force"]) == 0
+    with np.load(out, allow_pickle=False) as z:
+        assert json.loads(str(z["metadata"]))["sources"][0]["policy_noise"] == 0.1
+    assert M.main(["--paper", "hopper", "ER3", "--local", "--policy-noise", "-0.1", "--out", str(tmp_path / "x.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: --policy-noise must be >= 0") and not (tmp_path / "x.npz").exists()
