@@ -196,6 +196,14 @@ def main(argv=None):
         rng = np.random.default_rng(args.seed + step)
         torch.manual_seed(args.seed + step)
         print(f"resumed at step {step}")
+        # Rows the interrupted run wrote after its last checkpoint are written again from there.
+        prog = os.path.join(run_dir, "progress.csv")
+        with open(prog) as f:
+            lines = f.read().splitlines()
+        kept = lines[:1] + [ln for ln in lines[1:] if ln.strip() and float(ln.split(",")[0]) <= step]
+        with open(prog + ".tmp", "w") as f:
+            f.write("\n".join(kept) + "\n")
+        os.replace(prog + ".tmp", prog)
     else:
         json.dump(vars(args), open(os.path.join(run_dir, "config.json"), "w"), indent=1)
         with open(os.path.join(run_dir, "progress.csv"), "w") as f:

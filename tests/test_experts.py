@@ -1,4 +1,5 @@
 """The bundled behaviour policies (experts/*.pt) and the local datasets rolled out from them."""
+import csv
 import glob
 import json
 import os
@@ -66,3 +67,18 @@ def test_rollout_noise_from_the_policy_file(tmp_path, capsys):
     assert M.main(["--paper", "hopper", "ER3", "--local", "--policy-noise", "-0.1", "--out", str(tmp_path / "x.npz")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: --policy-noise must be >= 0") and not (tmp_path / "x.npz").exists()
+
+
+def test_train_expert_resume_rewrites_rows_after_the_checkpoint(tmp_path):
+    import train_expert as T
+    run = tmp_path / "run"
+    tiny = ["--env-id", "Hopper-v5", "--seed", "0", "--start-steps", "100", "--batch-size", "32",
+            "--eval-every", "100", "--eval-episodes", "1", "--snapshot-every", "100", "--save-every", "200"]
+    T.main([*tiny, "--total-steps", "200", "--run-dir", str(run)])  # checkpoint at 200
+    with open(run / "progress.csv", "a") as f:  # as if interrupted after one more evaluation
+        f.write("300,-1.00,0.00,-1.00,1.0\n")
+    rows = lambda: list(csv.DictReader(open(run / "progress.csv")))  # noqa: E731
+    assert [int(r["step"]) for r in rows()] == [100, 200, 300]
+    T.main([*tiny, "--total-steps", "400", "--resume", str(run)])
+    assert [int(r["step"]) for r in rows()] == [100, 200, 300, 400]  # 300 once, from the resumed run
+    assert rows()[2]["return_mean"] != "-1.00"
