@@ -655,8 +655,6 @@ def stats_table(rows, non_expert_name="Non-expert"):
 
 def recipe(args):
     """(expert spec, non-expert spec, mode, ratio, part, setting name, task) from the flags."""
-    if args.policy_noise is not None and not args.policy_noise >= 0:
-        raise UserError(f"--policy-noise must be >= 0 (a std), got {args.policy_noise}")
     if args.paper:
         if args.expert or args.non_expert or args.setting or args.ratio is not None:
             raise UserError("--paper sets the sources and the setting; drop --expert/--non-expert/--setting/--ratio")
@@ -802,6 +800,8 @@ def main(argv=None):
         for flag, value in (("--size", args.size), ("--non-expert-size", args.non_expert_size)):
             if value is not None and value <= 0:
                 raise UserError(f"{flag} {value} is not a positive number of transitions; pass e.g. {flag} 1000000")
+        if args.policy_noise is not None and not args.policy_noise >= 0:
+            raise UserError(f"--policy-noise must be >= 0 (a std), got {args.policy_noise}")
         if not args.out.endswith(".npz"):
             raise UserError(f"--out {args.out} is not a .npz path; give a name ending in .npz")
         if os.path.isdir(args.out) or (os.path.exists(args.out) and not args.force):
