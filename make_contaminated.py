@@ -522,6 +522,9 @@ def load_source(spec, role="expert", *, size=1_000_000, seed=0, task=None, polic
         env_id = header.pop("env_id")
         # A policy file may name the noise it keeps its return under (rollout_noise; bundled Hopper: 0.05).
         file_noise = header.pop("rollout_noise")
+        if policy_noise is None and not (file_noise >= 0 and math.isfinite(file_noise)):
+            raise UserError(f"{rest} carries rollout_noise {file_noise}, not a std >= 0; pass --policy-noise "
+                            "or write the file again with train_expert.py --rollout-noise")
         policy_noise = file_noise if policy_noise is None else policy_noise
         data, extra = rollout(env_id, size, seed, act, policy_noise, header["max_action"], f"{role} {spec}")
         if data["observations"].shape[1] != header["obs_dim"] or data["actions"].shape[1] != header["act_dim"]:

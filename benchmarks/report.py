@@ -30,6 +30,7 @@ import json
 import math
 import os
 import re
+import shlex
 import shutil
 import sys
 import time
@@ -609,8 +610,9 @@ def per_study(folders, lines):
 
 
 def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scores=None, hist_row=None,
-                 plots=True, preamble=None):
+                 plots=True, preamble=None, command=None):
     """Write the markdown report (and the plots); returns (markdown text, [png paths], notes).
+    command: the command line to print as the report's origin (default: the folders and --final-evals).
     study: a study folder, or a list of them (one report over all their runs).
     preamble: markdown put before the report (a results page's own text), separated by a rule."""
     studies = [study] if isinstance(study, (str, os.PathLike)) else list(study)
@@ -640,8 +642,9 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
     names = [R.VARIANTS[s].name for s in variants]
     md = [f"# Study report: {', '.join(R.cmd_path(f) for f, _ in folders)}", "",
           "Reproduction of Gao et al. (2022), *Robust Offline RL with Gradient Penalty and Constraint Relaxation*, "
-          "Table 1 and Figures 3–6, on this study's datasets. Written by `python benchmarks/report.py "
-          f"{names_of} --final-evals {final_evals}` on {time.strftime('%Y-%m-%d %H:%M')}.", "",
+          "Table 1 and Figures 3–6, on this study's datasets. Written by "
+          f"`{command or f'python benchmarks/report.py {names_of} --final-evals {final_evals}'}` "
+          f"on {time.strftime('%Y-%m-%d %H:%M')}.", "",
           "## Scale", "", *per_study(folders, lambda f, m: scale_lines(m, [r for r in runs if _in_study(r, f)])),
           "- score: D4RL normalised score 100·(R − min)/(max − min); mean ± std over the final "
           f"K = {final_evals} "
@@ -790,7 +793,9 @@ def main(argv=None):
         except OSError as e:
             raise R.UsageError(f"cannot read --preamble {args.preamble} ({e.strerror}); pass a markdown file")
     text, pngs, notes = build_report(args.study, args.final_evals, args.md, args.plots, overrides, hist,
-                                     plots=not args.no_plots, preamble=preamble)
+                                     plots=not args.no_plots, preamble=preamble,
+                                     command=shlex.join(["python", "benchmarks/report.py",
+                                                         *(sys.argv[1:] if argv is None else argv)]))
     for n in notes:
         print(f"note: {n}", file=sys.stderr)
     md_path = args.md or os.path.join(args.study[0], "report.md")

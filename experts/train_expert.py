@@ -63,6 +63,9 @@ def parse_args(argv=None):
                    help="RUN_DIR: copy the best-evaluated snapshot to --out")
     p.add_argument("--out", type=str, default=None)
     p.add_argument("--medium-fraction", type=float, default=1 / 3)
+    p.add_argument("--reference-return", type=float, default=None,
+                   help="with --pick-medium: the expert's return the fraction is of (default: the run's best "
+                        "evaluation), for a medium taken from a shorter run than the expert's")
     p.add_argument("--rollout-noise", type=float, default=None,
                    help="with --pick-*: store it in the file as make_contaminated.py's default --policy-noise "
                         "for this policy (else that default is 0.1)")
@@ -126,14 +129,14 @@ def normalized(env_id, ret):
     return 100.0 * (ret - lo) / (hi - lo)
 
 
-def pick(run_dir, out, medium_fraction=None, rollout_noise=None):
+def pick(run_dir, out, medium_fraction=None, rollout_noise=None, reference_return=None):
     rows = list(csv.DictReader(open(os.path.join(run_dir, "progress.csv"))))
     rows = [r for r in rows if os.path.exists(os.path.join(run_dir, "snapshots", f"policy_{int(r['step'])}.pt"))]
     best = max(rows, key=lambda r: float(r["return_mean"]))
     if medium_fraction is None:
         chosen = best
     else:
-        target = medium_fraction * float(best["return_mean"])
+        target = medium_fraction * (float(best["return_mean"]) if reference_return is None else reference_return)
         chosen = min(rows, key=lambda r: abs(float(r["return_mean"]) - target))
     src = os.path.join(run_dir, "snapshots", f"policy_{int(chosen['step'])}.pt")
     obj = torch.load(src, weights_only=True)
@@ -152,8 +155,10 @@ def main(argv=None):
             sys.exit("error: --pick-medium/--pick-expert need --out PATH")
         if args.rollout_noise is not None and not args.rollout_noise >= 0:
             sys.exit(f"error: --rollout-noise must be >= 0 (a std), got {args.rollout_noise}")
+        if args.reference_return is not None and not args.pick_medium:
+            sys.exit("error: --reference-return is for --pick-medium; drop it with --pick-expert")
         pick(args.pick_medium or args.pick_expert, args.out,
-             args.medium_fraction if args.pick_medium else None, args.rollout_noise)
+             args.medium_fraction if args.pick_medium else None, args.rollout_noise, args.reference_return)
         return
     import gymnasium as gym
     torch.set_num_threads(args.threads)

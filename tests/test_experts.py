@@ -67,6 +67,16 @@ def test_rollout_noise_from_the_policy_file(tmp_path, capsys):
     assert M.main(["--paper", "hopper", "ER3", "--local", "--policy-noise", "-0.1", "--out", str(tmp_path / "x.npz")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: --policy-noise must be >= 0") and not (tmp_path / "x.npz").exists()
+    # A policy file whose own rollout_noise is not a std is refused unless --policy-noise overrides it.
+    bad = torch.load(path, weights_only=True)
+    bad["rollout_noise"] = -0.5
+    torch.save(bad, tmp_path / "bad.pt")
+    spec = ["--expert", f"policy:{tmp_path / 'bad.pt'}", "--non-expert", "random:Hopper-v5", "--size", "300",
+            "--setting", "ER5"]
+    assert M.main([*spec, "--out", str(tmp_path / "y.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "carries rollout_noise -0.5" in err[-1] and not (tmp_path / "y.npz").exists()
+    assert M.main([*spec, "--policy-noise", "0.05", "--out", str(tmp_path / "y.npz")]) == 0
 
 
 def test_train_expert_resume_rewrites_rows_after_the_checkpoint(tmp_path):
@@ -82,3 +92,26 @@ def test_train_expert_resume_rewrites_rows_after_the_checkpoint(tmp_path):
     T.main([*tiny, "--total-steps", "400", "--resume", str(run)])
     assert [int(r["step"]) for r in rows()] == [100, 200, 300, 400]  # 300 once, from the resumed run
     assert rows()[2]["return_mean"] != "-1.00"
+
+
+def test_pick_expert_and_medium(tmp_path):
+    # --pick-expert copies the best-evaluated snapshot; --pick-medium the one closest to a third of the
+    # run's best return, or of --reference-return (a medium from a shorter run than the expert's).
+    import train_expert as T
+    run = tmp_path / "run"
+    (run / "snapshots").mkdir(parents=True)
+    returns = {10000: 500.0, 20000: 1100.0, 30000: 2900.0, 40000: 3050.0, 50000: 9000.0}
+    with open(run / "progress.csv", "w") as f:
+        f.write("step,return_mean,return_std,normalized,sps\n")
+        for step, ret in returns.items():
+            f.write(f"{step},{ret},1.0,{ret / 100},100\n")
+            torch.save({"format": "policy-v1", "train_steps": step}, run / "snapshots" / f"policy_{step}.pt")
+    picked = lambda name: torch.load(tmp_path / name, weights_only=True)  # noqa: E731
+    T.main(["--pick-expert", str(run), "--out", str(tmp_path / "e.pt")])
+    assert picked("e.pt")["train_steps"] == 50000 and picked("e.pt")["role"] == "expert"
+    T.main(["--pick-medium", str(run), "--out", str(tmp_path / "m.pt")])
+    assert picked("m.pt")["train_steps"] == 40000 and picked("m.pt")["role"] == "medium"  # 1/3 of 9000
+    T.main(["--pick-medium", str(run), "--reference-return", "3600", "--out", str(tmp_path / "m2.pt")])
+    assert picked("m2.pt")["train_steps"] == 20000  # 1/3 of 3600 = 1200
+    with pytest.raises(SystemExit, match="--reference-return is for --pick-medium"):
+        T.main(["--pick-expert", str(run), "--reference-return", "3600", "--out", str(tmp_path / "x.pt")])

@@ -440,6 +440,9 @@ def test_report_preamble(hand_study, tmp_path):
     res = run_cli("report.py", str(hand_study), "--no-plots", "--preamble", str(pre), "--md", str(md_path))
     assert res.returncode == 0, res.stderr
     assert md_path.read_text().startswith("# Results\n\nWhat we saw.\n\n---\n\n# Study report")
+    # The report names the whole command that wrote it, so the page can be regenerated as it is.
+    assert (f"Written by `python benchmarks/report.py {hand_study} --no-plots --preamble {pre} --md {md_path}`"
+            in md_path.read_text())
     bad = run_cli("report.py", str(hand_study), "--preamble", str(tmp_path / "nope.md"), "--md", str(md_path))
     assert bad.returncode == 2 and "cannot read --preamble" in bad.stderr and len(bad.stderr.splitlines()) == 1
 
