@@ -32,7 +32,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# MMD kernel by task (REFERENCE.md: the d4rl_evaluations settings; Gaussian for Adroit, paper
+# MMD kernel by task (the settings of rail-berkeley/d4rl_evaluations; Gaussian for Adroit, paper
 # appendix) and lambda_GP from paper Table 6, used by `--preset paper`.
 PAPER_PRESETS = {"walker2d": ("laplacian", 1.0), "hopper": ("laplacian", 1.0),
                  "halfcheetah": ("gaussian", 1.0), "door": ("gaussian", 1.0), "hammer": ("gaussian", 1.0),
@@ -114,7 +114,7 @@ def parse_args(argv=None):
     g.add_argument("--cr", action=argparse.BooleanOptionalAction, default=True,
                    help="critic-weighted constraint relaxation of the MMD constraint (Eq. 13)")
     g.add_argument("--preset", type=str, default="none", choices=["none", "paper"],
-                   help="paper: kernel and lambda_GP by task (REFERENCE.md, Table 6); explicit flags win")
+                   help="paper: kernel by task (d4rl_evaluations) and lambda_GP (Table 6); explicit flags win")
     g = p.add_argument_group("evaluation and logging")
     g.add_argument("--eval-every", type=int, default=5000)
     g.add_argument("--eval-episodes", type=int, default=10)

@@ -58,7 +58,7 @@ MUJOCO = ("hopper", "walker2d", "halfcheetah")
 ADROIT = ("door", "hammer", "pen", "relocate")
 TASK_ALIASES = {"walker": "walker2d", "cheetah": "halfcheetah"}
 
-# The paper's D4RL v0 files by name, relative to D4RL's server (REFERENCE.md).
+# The paper's D4RL v0 files by name, relative to D4RL's server (as D4RL's own infos.py lists them).
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl"
 D4RL_V0 = {f"{t}_{k}": f"gym_mujoco/{t}_{k}.hdf5"
            for t in MUJOCO for k in ("expert", "random", "medium", "medium_expert")}
@@ -196,7 +196,7 @@ class Progress:
 
 def qlearning_transitions(observations, actions, rewards, terminals, timeouts=None,
                           next_observations=None, max_episode_steps=None):
-    """D4RL's `qlearning_dataset` rule (REFERENCE.md), which gives the paper's sizes (Tables 3-4):
+    """D4RL's `qlearning_dataset` rule (d4rl/__init__.py), which gives the paper's sizes (Tables 3-4):
     for i in 0..N-2 the transition is (obs[i], a[i], r[i], obs[i+1]), and rows where the episode hit
     its time limit are skipped: `timeouts[i]`, or, for files without `timeouts`, D4RL's step counter
     reaching `max_episode_steps - 1`. As in D4RL the counter restarts at 0 on a terminal row and that

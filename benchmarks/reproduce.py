@@ -4,17 +4,19 @@ A study is a grid of algorithm variants x datasets (task x setting) x seeds. Eve
 td3bc_pp.py or bear_pp.py, started as its own process with one torch thread; up to --jobs run at
 once. The datasets are built first (once; an existing file is reused) with make_contaminated.py.
 
-    # all 7 variants x 3 datasets x 3 seeds at a reduced scale of 100k updates (on locally made data
-    # the TD3+BC collapse showed within ~100k updates, REFERENCE.md); see the cost estimate below
-    python benchmarks/reproduce.py --datasets walker2d:ER5 walker2d:ER7 halfcheetah:ER7 \\
-        --updates 100000 --eval-every 5000 --dataset-size 1000000 --gp-closed-form --out runs/study-er
-    python benchmarks/report.py runs/study-er                 # table, verdicts, plots
+    # one cell of docs/results.md: 5 variants x walker2d ER5 x seed 0 at 150k updates (on locally
+    # made data TD3+BC's critic diverged after ~90k updates there)
+    python benchmarks/reproduce.py --variants TD3BC++ +GP TD3+BC +CR BC --datasets walker2d:ER5 \\
+        --seeds 0 --updates 150000 --eval-every 10000 --dataset-size 1000000 --gp-closed-form --jobs 2 \\
+        --out runs/study
+    python benchmarks/report.py runs/study                    # table, verdicts, plots
     python benchmarks/reproduce.py ... --dry-run              # the commands; what is done already
 
-Cost of that study on a 2-core CPU, estimated from the one-thread speeds measured before
-(REFERENCE.md: TD3+BC ~ 160-215 updates/s, TD3BC++ ~ 46-74, BEAR-QL ~ 4x TD3+BC's time per
-update), not measured with this script: ~25 core-hours of updates plus evaluations, so roughly
-12-16 h with --jobs 2, plus building the datasets.
+Cost, measured (docs/results.md): that cell took 2 h 6 min with --jobs 2 on a 2-core Intel Xeon
+beside one more process (TD3BC++ and +GP 34 updates/s, TD3+BC and +CR 80, BC ~120; building the
+1M-transition dataset 154 s). BEAR-QL costs ~8x TD3+BC's time per update (docs/performance.md). The grid
+(3 datasets x 3 seeds, 5 TD3 variants) is therefore ~18 h on such a machine: run it in parts
+(--seeds, --datasets) and pool them with report.py.
 
 Layout of the study folder --out:
     study.json                                  manifest: commands, scale, hardware, statuses
@@ -702,7 +704,7 @@ def _run_study(args, argv, out, scale, datasets, runs, by_name, builds, plan):
                 rec.update(status="failed", error=str(e))
                 continue
         tasks.append((run.name, cmd, run.log))
-    # The slow trainer first (BEAR-QL takes ~4x TD3+BC per update), so the pool ends evenly.
+    # The slow trainer first (BEAR-QL takes ~8x TD3+BC per update, docs/performance.md), so the pool ends evenly.
     tasks.sort(key=lambda t: VARIANTS[by_name[t[0]].variant].script != "bear_pp.py")
     save()
     if tasks and not interrupted:

@@ -1,5 +1,5 @@
 """Tests of bear_pp.py against the paper (Eq. 5, 10, 12, 13) and the BEAR-QL reference facts
-(REFERENCE.md), not against itself. Run: pytest tests/test_bear_pp.py"""
+(rlkit's BEARTrainer in rail-berkeley/d4rl_evaluations), not against itself. Run: pytest tests/test_bear_pp.py"""
 import copy
 import csv
 import json
@@ -41,7 +41,7 @@ def float64():
 
 
 # ----------------------------------------------------------------------------------------------
-# MMD (REFERENCE.md: laplacian exp(-sum|x-y| / (2 sigma)), gaussian exp(-sum (x-y)^2 / (2 sigma)),
+# MMD (rlkit: laplacian exp(-sum|x-y| / (2 sigma)), gaussian exp(-sum (x-y)^2 / (2 sigma)),
 # MMD = sqrt(kxx + kyy - 2 kxy + 1e-6))
 # ----------------------------------------------------------------------------------------------
 def mmd_double_loop(x, y, kernel, sigma):
@@ -233,7 +233,7 @@ def q(head, s, a):
 
 def reference_step(actor, critic, critic_t, vae, log_alpha, batch, it, warmup, kernel, cr,
                    sigma=20.0, eps=0.05, gamma=0.99, tau=0.005, n_target=10, n_mmd=4):
-    """BEAR-QL as REFERENCE.md and rlkit's BEARTrainer describe it, with the in-place bug fixed
+    """BEAR-QL as rlkit's BEARTrainer (d4rl_evaluations) defines it, with the in-place bug fixed
     (actor and critic losses on the pre-update networks) and, for cr=True, Eq. 13's W."""
     s, a, r, s2, nd = batch
     B, A, L = a.shape[0], a.shape[1], 2 * a.shape[1]
@@ -386,7 +386,7 @@ def test_evaluate_picks_the_highest_q1_sample():
     ([], "HalfCheetah-v5", ("laplacian", 1.0)),
 ])
 def test_preset_paper_kernel_and_gp_lambda(flags, env_id, expected):
-    """REFERENCE.md kernels (laplacian hopper/walker2d, gaussian halfcheetah/Adroit), Table 6 lambda_GP;
+    """d4rl_evaluations kernels (laplacian hopper/walker2d, gaussian halfcheetah/Adroit), Table 6 lambda_GP;
     explicit flags win."""
     args = bear_pp.parse_args(flags)
     bear_pp.resolve_preset(args, env_id)
