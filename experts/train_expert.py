@@ -62,6 +62,9 @@ def parse_args(argv=None):
     p.add_argument("--pick-expert", type=str, default=None,
                    help="RUN_DIR: copy the best-evaluated snapshot to --out")
     p.add_argument("--out", type=str, default=None)
+    p.add_argument("--step", type=int, default=None,
+                   help="with --pick-expert: take the snapshot of this step instead of the best-evaluated one "
+                        "(e.g. one that keeps its return under rollout noise, experts/README.md)")
     p.add_argument("--medium-fraction", type=float, default=1 / 3)
     p.add_argument("--reference-return", type=float, default=None,
                    help="with --pick-medium: the expert's return the fraction is of (default: the run's best "
@@ -129,11 +132,16 @@ def normalized(env_id, ret):
     return 100.0 * (ret - lo) / (hi - lo)
 
 
-def pick(run_dir, out, medium_fraction=None, rollout_noise=None, reference_return=None):
+def pick(run_dir, out, medium_fraction=None, rollout_noise=None, reference_return=None, step=None):
     rows = list(csv.DictReader(open(os.path.join(run_dir, "progress.csv"))))
     rows = [r for r in rows if os.path.exists(os.path.join(run_dir, "snapshots", f"policy_{int(r['step'])}.pt"))]
     best = max(rows, key=lambda r: float(r["return_mean"]))
-    if medium_fraction is None:
+    if step is not None:
+        chosen = next((r for r in rows if int(r["step"]) == step), None)
+        if chosen is None:
+            sys.exit(f"error: {run_dir} has no evaluated snapshot at step {step}; "
+                     f"steps with one: {', '.join(r['step'] for r in rows)}")
+    elif medium_fraction is None:
         chosen = best
     else:
         target = medium_fraction * (float(best["return_mean"]) if reference_return is None else reference_return)
@@ -157,8 +165,10 @@ def main(argv=None):
             sys.exit(f"error: --rollout-noise must be >= 0 (a std), got {args.rollout_noise}")
         if args.reference_return is not None and not args.pick_medium:
             sys.exit("error: --reference-return is for --pick-medium; drop it with --pick-expert")
-        pick(args.pick_medium or args.pick_expert, args.out,
-             args.medium_fraction if args.pick_medium else None, args.rollout_noise, args.reference_return)
+        if args.step is not None and not args.pick_expert:
+            sys.exit("error: --step is for --pick-expert; drop it with --pick-medium")
+        pick(args.pick_medium or args.pick_expert, args.out, args.medium_fraction if args.pick_medium else None,
+             args.rollout_noise, args.reference_return, args.step)
         return
     import gymnasium as gym
     torch.set_num_threads(args.threads)

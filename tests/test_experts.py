@@ -113,5 +113,9 @@ def test_pick_expert_and_medium(tmp_path):
     assert picked("m.pt")["train_steps"] == 40000 and picked("m.pt")["role"] == "medium"  # 1/3 of 9000
     T.main(["--pick-medium", str(run), "--reference-return", "3600", "--out", str(tmp_path / "m2.pt")])
     assert picked("m2.pt")["train_steps"] == 20000  # 1/3 of 3600 = 1200
+    T.main(["--pick-expert", str(run), "--step", "30000", "--out", str(tmp_path / "e2.pt")])
+    assert picked("e2.pt")["train_steps"] == 30000 and picked("e2.pt")["role"] == "expert"
+    with pytest.raises(SystemExit, match="no evaluated snapshot at step 35000"):
+        T.main(["--pick-expert", str(run), "--step", "35000", "--out", str(tmp_path / "x.pt")])
     with pytest.raises(SystemExit, match="--reference-return is for --pick-medium"):
         T.main(["--pick-expert", str(run), "--reference-return", "3600", "--out", str(tmp_path / "x.pt")])
