@@ -4,16 +4,16 @@ A study is a grid of algorithm variants x datasets (task x setting) x seeds. Eve
 td3bc_pp.py or bear_pp.py, started as its own process with one torch thread; up to --jobs run at
 once. The datasets are built first (once; an existing file is reused) with make_contaminated.py.
 
-    # one cell of docs/results.md: 5 variants x walker2d ER5 x seed 0 at 150k updates (on locally
-    # made data TD3+BC's critic diverged after ~90k updates there)
+    # one cell of the study (docs/results-walker2d-ER5-s0.md): 5 variants x walker2d ER5 x seed 0 at
+    # 150k updates (on locally made data TD3+BC's critic diverged after ~90k updates there)
     python benchmarks/reproduce.py --variants TD3BC++ +GP TD3+BC +CR BC --datasets walker2d:ER5 \\
         --seeds 0 --updates 150000 --eval-every 10000 --dataset-size 1000000 --gp-closed-form --jobs 2 \\
         --out runs/study
     python benchmarks/report.py runs/study                    # table, verdicts, plots
     python benchmarks/reproduce.py ... --dry-run              # the commands; what is done already
 
-Cost, measured (docs/results.md): that cell took 2 h 6 min with --jobs 2 on a 2-core Intel Xeon
-beside one more process (TD3BC++ and +GP 34 updates/s, TD3+BC and +CR 80, BC ~120; building the
+Cost, measured (docs/results-walker2d-ER5-s0.md): that cell took 2 h 6 min with --jobs 2 on a 2-core
+Intel Xeon beside one more process (TD3BC++ and +GP 34 updates/s, TD3+BC and +CR 80, BC ~120; building the
 1M-transition dataset 154 s). BEAR-QL costs ~8x TD3+BC's time per update (docs/performance.md). The grid
 (3 datasets x 3 seeds, 5 TD3 variants) is therefore ~18 h on such a machine: run it in parts
 (--seeds, --datasets) and pool them with report.py.

@@ -314,6 +314,17 @@ def test_export_is_a_small_study_the_report_reads(tiny_study, tmp_path):
     assert not list((tmp_path / "committed").glob("*.tmp"))
 
 
+@pytest.mark.skipif(not os.path.isdir(os.path.join(ROOT, ".git")), reason="needs the git checkout")
+def test_exported_studies_in_docs_are_not_git_ignored():
+    # An export under docs/results/studies/ holds a runs/ folder; an ignore rule for runs/ anywhere
+    # (instead of the top-level /runs/) once kept a whole exported study out of the repository.
+    for name in RR.EXPORT_FILES:
+        path = f"docs/results/studies/any-study/runs/td3bc__walker2d-ER5__s0/{name}"
+        res = subprocess.run(["git", "check-ignore", "-q", path], cwd=ROOT)
+        assert res.returncode == 1, f"{path} is git-ignored: an exported study would not be committed"
+    assert subprocess.run(["git", "check-ignore", "-q", "runs/study/study.json"], cwd=ROOT).returncode == 0
+
+
 def test_report_over_several_studies(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     write_run(a, "td3bc__walker2d-ER5__s0", [20, 80, 10, 20, 30])
