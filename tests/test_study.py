@@ -5,6 +5,7 @@ are computed by hand from the hand-written progress.csv values, not by calling t
 """
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -314,7 +315,8 @@ def test_export_is_a_small_study_the_report_reads(tiny_study, tmp_path):
     assert not list((tmp_path / "committed").glob("*.tmp"))
 
 
-@pytest.mark.skipif(not os.path.isdir(os.path.join(ROOT, ".git")), reason="needs the git checkout")
+@pytest.mark.skipif(not os.path.isdir(os.path.join(ROOT, ".git")) or shutil.which("git") is None,
+                    reason="needs the git checkout and git")
 def test_exported_studies_in_docs_are_not_git_ignored():
     # An export under docs/results/studies/ holds a runs/ folder; an ignore rule for runs/ anywhere
     # (instead of the top-level /runs/) once kept a whole exported study out of the repository.
