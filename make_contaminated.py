@@ -793,8 +793,23 @@ def build(args):
             "counts": {"total": n_rows(data), "expert": n_exp, "non_expert": n_rows(data) - n_exp},
             "average_reward": float(np.mean(data["rewards"], dtype=np.float64)),
             "sources": [s.info for s in sources], "seed": args.seed, "non_expert_part": part,
-            "clipped_actions": clipped, "tool": "make_contaminated.py", "version": VERSION}
+            "clipped_actions": clipped, "tool": "make_contaminated.py", "version": VERSION,
+            "libraries": library_versions()}
     return data, meta
+
+
+def library_versions():
+    """Versions of what shapes a rolled-out dataset. A rollout repeats exactly on one machine and
+    library set, but a last-bit difference elsewhere (another MuJoCo build, torch picking other CPU
+    kernels) grows over a chaotic episode into other episodes; the file records what built it."""
+    from importlib.metadata import PackageNotFoundError, version
+    out = {"python": sys.version.split()[0]}
+    for name in ("numpy", "torch", "gymnasium", "mujoco"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 def main(argv=None):

@@ -344,20 +344,26 @@ def shell(cmd):
 # Hardware and the manifest
 # ----------------------------------------------------------------------------------------------
 def hardware_info(jobs):
-    cpu = None
+    cpu, vector_isa = None, None
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.lower().startswith("model name"):
+                key = line.split(":", 1)[0].strip().lower()
+                if key == "model name" and cpu is None:
                     cpu = line.split(":", 1)[1].strip()
+                elif key == "flags" and vector_isa is None:  # the AVX levels decide torch's CPU kernels
+                    vector_isa = sorted(f for f in line.split(":", 1)[1].split() if f.startswith("avx"))
+                if cpu is not None and vector_isa is not None:
                     break
     except OSError:
         pass
-    try:
-        from importlib.metadata import version
-        torch_version = version("torch")
-    except Exception:
-        torch_version = None
+    from importlib.metadata import PackageNotFoundError, version
+    libraries = {}
+    for name in ("torch", "numpy", "gymnasium", "mujoco"):
+        try:
+            libraries[name] = version(name)
+        except PackageNotFoundError:
+            libraries[name] = None
     gpu = None
     if shutil.which("nvidia-smi"):
         try:
@@ -366,8 +372,8 @@ def hardware_info(jobs):
         except (OSError, subprocess.SubprocessError):
             gpu = None
     return {"cpu_model": cpu or platform.processor() or platform.machine(), "cpu_cores": os.cpu_count(),
-            "platform": platform.platform(), "python": platform.python_version(), "torch": torch_version,
-            "gpu": gpu, "threads_per_run": 1, "jobs": jobs}
+            "cpu_vector_isa": vector_isa, "platform": platform.platform(), "python": platform.python_version(),
+            **libraries, "gpu": gpu, "threads_per_run": 1, "jobs": jobs}
 
 
 def study_command(argv):

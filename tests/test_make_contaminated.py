@@ -4,6 +4,7 @@ D4RL's layout, a local Minari dataset and policy files are made here; rollouts a
 import hashlib
 import json
 import os
+import platform
 import subprocess
 import sys
 import warnings
@@ -116,6 +117,8 @@ def mc_load(path):
     assert arrays["observations"].shape == arrays["next_observations"].shape
     assert np.abs(arrays["actions"]).max() <= 1.0
     assert meta["format"] == "contaminated-v1" and meta["version"] == mc.VERSION
+    assert meta["libraries"]["numpy"] == np.__version__ and meta["libraries"]["python"] == platform.python_version()
+    assert set(meta["libraries"]) == {"python", "numpy", "torch", "gymnasium", "mujoco"}
     for k in ("env_id", "ref_min_score", "ref_max_score", "setting", "ratio", "counts", "average_reward",
               "sources", "seed"):
         assert k in meta, k

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -223,6 +224,7 @@ def test_study_runs_end_to_end(tiny_study):
     assert m["scale"] == {"updates": 20, "eval_every": 10, "eval_episodes": 1, "save_every": 10,
                           "dataset_size": 1_000_000}
     assert m["hardware"]["threads_per_run"] == 1 and m["hardware"]["cpu_model"] and m["hardware"]["torch"]
+    assert m["hardware"]["mujoco"] == mujoco.__version__ and m["hardware"]["numpy"] == np.__version__
     cmds = {r["name"]: r["command"] for r in m["runs"]}
     assert "td3bc_pp.py --gp-lambda 0 --no-cr --dataset" in cmds["td3bc__hopper-ER5__s0"]
     assert "--batch-size 32 --gp-repeats 2 --diag-size 20" in cmds["td3bc_pp__hopper-ER5__s0"]
