@@ -463,6 +463,12 @@ def test_policy_noise_and_mix_with_random(tmp_path, outdir, capsys):
         det = torch.tanh(net((torch.from_numpy(a["observations"][:350]) - mean) / std)).numpy()
     noise = (a["actions"][:350] - det)[np.abs(a["actions"][:350]) < 0.999]
     assert 0.08 < noise.std() < 0.12 and abs(noise.mean()) < 0.02
+    # The same command on the same machine builds the same file (what library_versions' note relies on).
+    rc, _, err = mc_main(capsys, "--expert", f"policy:{pol}", "--non-expert", "random:Hopper-v5", "--ratio", 0.3,
+                         "--size", 500, "--out", outdir / "p2.npz")
+    assert rc == 0, err
+    b, meta_b = mc_load(outdir / "p2.npz")
+    assert meta_b == meta and all(np.array_equal(a[k], b[k]) for k in a)
 
 
 def test_paper_local_uses_bundled_policies(tmp_path, outdir, capsys):
