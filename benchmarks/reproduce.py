@@ -352,7 +352,7 @@ def hardware_info(jobs):
                 if key == "model name" and cpu is None:
                     cpu = line.split(":", 1)[1].strip()
                 elif key == "flags" and vector_isa is None:  # the AVX levels decide torch's CPU kernels
-                    vector_isa = sorted(f for f in line.split(":", 1)[1].split() if f.startswith("avx"))
+                    vector_isa = sorted(flag for flag in line.split(":", 1)[1].split() if flag.startswith("avx"))
                 if cpu is not None and vector_isa is not None:
                     break
     except OSError:
