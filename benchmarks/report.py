@@ -332,8 +332,9 @@ def _present(cells, slugs):
     return [s for s in slugs if s in cells and any(r.rows for r in cells[s].runs)]
 
 
-def plot_all(rows, cells_by_row, experts, plot_dir, hist_row=None):
-    """Write the PNGs; returns [(title, path, caption)]."""
+def plot_all(rows, cells_by_row, experts, plot_dir, hist_rows=None):
+    """Write the PNGs; returns [(title, path, caption)]. hist_rows: the settings of the Q histograms
+    (default: one, the largest random share with both runs)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -386,9 +387,10 @@ def plot_all(rows, cells_by_row, experts, plot_dir, hist_row=None):
                       f"Divergence on expert vs non-expert states (Fig. 4), {row[0]} {row[1]}",
                       "75th percentile of ‖π(s) − a‖² on held-out transitions; mean over seeds; log scale")
 
-    # Fig. 6: Q histograms, without vs with GP, on one setting
-    pick = _hist_choice(rows, cells_by_row, hist_row)
-    if pick:
+    # Fig. 6: Q histograms, without vs with GP, on one setting each
+    for pick in [_hist_choice(rows, cells_by_row, r) for r in (hist_rows or [None])]:
+        if not pick:
+            continue
         row, pair = pick
         fig, axes = plt.subplots(2, 2, figsize=(10, 6.5))
         for col, slug in enumerate(pair):
@@ -609,7 +611,7 @@ def per_study(folders, lines):
     return out
 
 
-def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scores=None, hist_row=None,
+def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scores=None, hist_rows=None,
                  plots=True, preamble=None, command=None):
     """Write the markdown report (and the plots); returns (markdown text, [png paths], notes).
     command: the command line to print as the report's origin (default: the folders and --final-evals).
@@ -686,7 +688,13 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
         md.append(msg)
         notes.append(msg)
     else:
-        made = plot_all(rows, cells_by_row, experts, plot_dir, hist_row)
+        made = plot_all(rows, cells_by_row, experts, plot_dir, hist_rows)
+        drawn = {os.path.basename(path) for _, path, _ in made}
+        for task, setting in hist_rows or []:
+            if f"qhist_{task}-{setting}.png" not in drawn:
+                notes.append(f"no Q histogram for {task} {setting}: it needs q_values.npz of a TD3+BC run and a "
+                             "TD3+BC+GP or TD3BC++ run (or BEAR-QL and BEAR++) of that setting; drop that "
+                             "--hist-setting or run them")
         for title, path, caption in made:
             rel = os.path.relpath(path, os.path.dirname(md_path))
             md += [f"### {title}", "", f"![{title}]({rel})", "", caption + ".", ""]
@@ -754,8 +762,9 @@ def parse_args(argv=None):
                    help="markdown file put before the report (e.g. a results page's discussion)")
     p.add_argument("--expert-score", action="append", default=[], metavar="TASK=SCORE",
                    help="the expert score the verdicts compare with (default: from the expert policy file or data)")
-    p.add_argument("--hist-setting", type=str, default=None, metavar="TASK:SETTING",
-                   help="setting of the Q histogram figure (default: the largest random share with both runs)")
+    p.add_argument("--hist-setting", type=str, action="append", default=[], metavar="TASK:SETTING",
+                   help="setting of a Q histogram figure (Fig. 6), repeat for several (default: one, the largest "
+                        "random share with both runs)")
     return p.parse_args(argv)
 
 
@@ -781,10 +790,7 @@ def main(argv=None):
             raise R.UsageError(f"bad --expert-score {item!r}; write TASK=SCORE, e.g. walker2d=95.3")
         if not sep:
             raise R.UsageError(f"bad --expert-score {item!r}; write TASK=SCORE, e.g. walker2d=95.3")
-    hist = None
-    if args.hist_setting:
-        task, setting, _ = R.parse_dataset(args.hist_setting)
-        hist = (task, setting)
+    hist = [R.parse_dataset(item)[:2] for item in args.hist_setting] or None
     preamble = None
     if args.preamble:
         try:

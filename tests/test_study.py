@@ -449,6 +449,20 @@ def test_report_plots(hand_study, tmp_path):
     assert "](../figs/qhist_walker2d-ER5.png)" in md and "](../figs/curves_walker2d-ER7.png)" in md
 
 
+def test_report_hist_settings(hand_study, tmp_path):
+    # --hist-setting repeats; a setting without a with/without-GP pair is named, not silently skipped
+    pytest.importorskip("matplotlib")
+    plots = tmp_path / "figs"
+    res = run_cli("report.py", str(hand_study), "--plots", str(plots), "--md", str(tmp_path / "r.md"),
+                  "--hist-setting", "walker2d:ER7", "--hist-setting", "walker2d:ER5")
+    assert res.returncode == 0, res.stderr
+    assert [n for n in os.listdir(plots) if n.startswith("qhist")] == ["qhist_walker2d-ER5.png"]
+    assert "note: no Q histogram for walker2d ER7: it needs q_values.npz of a TD3+BC run" in res.stderr
+    res = run_cli("report.py", str(hand_study), "--no-plots", "--md", str(tmp_path / "r.md"),
+                  "--hist-setting", "walker2d")
+    assert res.returncode == 2 and res.stderr.startswith("error: bad dataset 'walker2d'")
+
+
 def test_report_preamble(hand_study, tmp_path):
     pre, md_path = tmp_path / "pre.md", tmp_path / "page.md"
     pre.write_text("# Results\n\nWhat we saw.\n")
