@@ -339,6 +339,7 @@ def plot_all(rows, cells_by_row, experts, plot_dir, hist_rows=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.ticker import FuncFormatter
 
     os.makedirs(plot_dir, exist_ok=True)
     made = []
@@ -414,6 +415,7 @@ def plot_all(rows, cells_by_row, experts, plot_dir, hist_rows=None):
                     ax.plot(st, mean, color=color, label=f"mean Q, {label} actions")
                     ax.fill_between(st, lo, hi, color=color, alpha=0.15, linewidth=0)
             ax.set(xlabel="update", ylabel="mean Q (seeds: min–max)")
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: fmt_steps(int(x))))  # 150k, not 150000
             ax.legend(fontsize=8)
         save(fig, f"qhist_{row[0]}-{row[1]}.png",
              f"Q values of expert vs non-expert actions (Fig. 6), {row[0]} {row[1]}",
