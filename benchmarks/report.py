@@ -417,7 +417,7 @@ def plot_all(rows, cells_by_row, experts, plot_dir, hist_rows=None):
             ax.set(xlabel="update", ylabel="mean Q (seeds: min–max)")
             ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: fmt_steps(int(x))))  # 150k, not 150000
             ax.legend(fontsize=8)
-        save(fig, f"qhist_{row[0]}-{row[1]}.png",
+        save(fig, qhist_name(row),
              f"Q values of expert vs non-expert actions (Fig. 6), {row[0]} {row[1]}",
              f"top: histograms at the final evaluation ({R.VARIANTS[pair[0]].name} without GP, "
              f"{R.VARIANTS[pair[1]].name} with GP); bottom: mean Q over training")
@@ -447,6 +447,10 @@ def _draw_metrics(plt, families, cells, metrics, name, ylabel, save, title, capt
     else:
         plt.close(fig)
     return drawn
+
+
+def qhist_name(row):
+    return f"qhist_{row[0]}-{row[1]}.png"
 
 
 def _q_file(run):
@@ -693,7 +697,7 @@ def build_report(study, final_evals=10, md_path=None, plot_dir=None, expert_scor
         made = plot_all(rows, cells_by_row, experts, plot_dir, hist_rows)
         drawn = {os.path.basename(path) for _, path, _ in made}
         for task, setting in hist_rows or []:
-            if f"qhist_{task}-{setting}.png" not in drawn:
+            if qhist_name((task, setting)) not in drawn:
                 notes.append(f"no Q histogram for {task} {setting}: it needs q_values.npz of a TD3+BC run and a "
                              "TD3+BC+GP or TD3BC++ run (or BEAR-QL and BEAR++) of that setting; drop that "
                              "--hist-setting or run them")
