@@ -40,7 +40,7 @@ CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
               "gp/grad_norm_mean", "gp/grad_norm_max", "cr/weight_mean",
               "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
               "diag/q_expert_mean", "diag/q_nonexpert_mean",
-              "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert"]
+              "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert", "eval/episode_returns"]
 
 
 CKPT_MODULES = ("actor", "critic", "actor_t", "critic_t", "opt_actor", "opt_critic")  # nets + optimisers
@@ -437,7 +437,7 @@ def evaluate(actor, env, episodes, seed, obs_mean, obs_std, device):
             ret += float(reward)
             done = terminated or truncated
         returns.append(ret)
-    return float(np.mean(returns)), float(np.std(returns))
+    return float(np.mean(returns)), float(np.std(returns)), returns
 
 
 def diagnostics(actor, critic, held):
@@ -624,11 +624,13 @@ def main(argv=None):
         update(it, (S[idx], A[idx], R[idx], S2[idx], ND[idx]), nets, opts, args, max_action, stats)
 
         if it % args.eval_every == 0 or it == args.total_updates:
-            ret, ret_std = evaluate(actor, env, args.eval_episodes, args.seed + 100, obs_mean, obs_std, device)
+            ret, ret_std, returns = evaluate(actor, env, args.eval_episodes, args.seed + 100, obs_mean, obs_std,
+                                             device)
             diag, qs = diagnostics(actor, critic, held)
             row = {"step": it, "eval/return": ret, "eval/return_std": ret_std,
                    "eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min),
-                   **read_stats(stats), **diag}
+                   **read_stats(stats), **diag,
+                   "eval/episode_returns": " ".join(f"{r:.1f}" for r in returns)}  # episode i: env seed+100+i
             rows.append(row)
             write_csv(os.path.join(run_dir, "progress.csv"), rows)
             q_history["step"].append(it)
@@ -638,7 +640,8 @@ def main(argv=None):
             t_last, it_last = time.time(), it
             if writer:
                 for k, v in row.items():
-                    writer.add_scalar(k, v, it)
+                    if not isinstance(v, str):
+                        writer.add_scalar(k, v, it)
                 writer.add_scalar("charts/SPS", sps, it)
             if args.track:
                 wandb.log({**row, "charts/SPS": sps}, step=it)
