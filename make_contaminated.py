@@ -12,8 +12,11 @@ a gymnasium env. The output is one .npz file described in docs/datasets.md.
     python make_contaminated.py --paper walker2d ER3 --local --out data/walker2d-ER3-local.npz
     python make_contaminated.py --expert d4rl:walker2d_expert.hdf5 --non-expert random:Walker2d-v5 \\
         --ratio 0.3 --out data/mine.npz
+
+Reading order: the flags, the paper's rule, how the flags pick the sources, the sources, infrastructure.
 """
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -75,18 +78,12 @@ SETTINGS["EM"] = ("medium", None, None)
 # [0, 1e6) of hopper-medium-expert-v0 equal hopper-expert-v0); the file itself says nothing about it.
 MEDIUM_EXPERT_SPLIT = 1_000_000
 DEFAULT_POLICY_NOISE = 0.1  # see docs/datasets.md, "Rollout noise"
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    def error(self, message):  # argparse would print the usage block first; keep errors to one line
-        raise UserError(f"{message}; see --help")
+SOURCE_TYPES = "d4rl:PATH, d4rl-v0:NAME, minari:ID, npz:PATH, random:ENV_ID or policy:PATH"
 
 
 def parse_args(argv=None):
-    p = ArgumentParser(description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="Sources: d4rl:PATH, d4rl-v0:NAME, minari:ID, npz:PATH, "
-                                       "random:ENV_ID, policy:PATH (docs/datasets.md)")
+    p = ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog=f"Sources: {SOURCE_TYPES.replace(' or', ',')} (docs/datasets.md)")
     p.add_argument("--expert", type=str, default=None, help="the expert source SRC")
     p.add_argument("--non-expert", type=str, default=None, help="the non-expert source SRC")
     mode = p.add_mutually_exclusive_group()
@@ -123,80 +120,75 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-class UserError(Exception):
-    """Bad input: main() prints `error: <message>` as one line and exits with 2."""
+# ===================================================================================================
+# THE PAPER'S RULE (Appendix A, Tables 3-4): which rows are kept, in what order, with what labels.
+#
+#   N     the expert source's transitions: a D4RL file's after D4RL's rule          qlearning_transitions
+#         (a generated random:/policy: expert: N = --size, and only its N - n kept rows are rolled out)
+#   n     = floor(r N) non-expert transitions, N - n expert ones, computed exactly   split_counts
+#         (r: SETTINGS above, the paper's 10/30/50/70 %, or --ratio)
+#   ER/EC the expert's FIRST N - n transitions, then the non-expert's FIRST n (random, ER)
+#         or LAST n (cloned, EC: D4RL cloned-v0 files hold the BC rollouts last)    mix_replace
+#   EM    all expert transitions, then all medium ones                              mix_concat
+#         (one D4RL medium-expert file: its two halves, the higher-reward half first
+#          and labelled expert; D4RL stores no label, this is our rule)             medium_expert_halves
+#   labels is_expert = True on the expert's rows, False on the others'; the last transition of each
+#         part is a cut (timeouts = True unless it is terminal)                     closed, labelled
+#   --ratio 0 converts one source: all its rows, labelled expert unless the source labels itself
+# ===================================================================================================
 
 
-class Source(NamedTuple):
-    data: dict  # arrays of the format; "is_expert" only where the source itself labels its data
-    info: dict  # metadata entry: role, spec, sha256, ...
-    env_id: str = None
-    task: str = None
-    ref: tuple = None  # (ref_min_score, ref_max_score) from the source's own metadata
+def split_counts(total, ratio):
+    """(n_expert, n_non_expert) with n_non_expert = floor(ratio * total), computed exactly: the paper's
+    counts (Tables 3-4) come out, e.g. hopper 999,034 at 0.3 -> 299,710. A float ratio is read by its
+    decimal repr (0.3 -> 3/10), so floor(0.29 * 100) is 29, not float's 28."""
+    n = math.floor((ratio if isinstance(ratio, Fraction) else Fraction(str(ratio))) * total)
+    return total - n, n
 
 
-# ---------------------------------------------------------------------------------------------------
-# Helpers
+def mix_replace(expert, non_expert, ratio, part="first", total=None):
+    """ER, EC: keep the expert's first N - n transitions and append the non-expert's first n (random,
+    as in the paper) or last n (cloned, as the authors' code does). `total` gives N where the expert
+    holds only the N - n transitions kept (a rollout need not make the rest)."""
+    n_exp, n_non = split_counts(n_rows(expert) if total is None else total, ratio)
+    have = 0 if non_expert is None else n_rows(non_expert)
+    if have < n_non:
+        raise UsageError(f"the non-expert source has {have:,} transitions, {n_non:,} are needed; "
+                         "use a larger non-expert source or a smaller ratio")
+    rows = slice(have - n_non, have) if part == "last" else slice(0, n_non)
+    parts = [labelled(closed({k: v[:n_exp] for k, v in expert.items()}), True)]
+    if n_non:
+        parts.append(labelled(closed({k: v[rows] for k, v in non_expert.items()}), False))
+    return concat(parts)
 
 
-def infer_task(*names):
-    """The task named in any of `names` (file names, dataset ids, env ids), else None."""
-    for name in names:
-        for token in re.split(r"[^a-z0-9]+", str(name or "").lower()):
-            token = token.removeprefix("adroithand")
-            token = TASK_ALIASES.get(token, token)
-            if token in TASKS:
-                return token
-    return None
+def mix_concat(expert, non_expert):
+    """EM: all expert transitions, then all non-expert (medium) ones."""
+    return concat([labelled(closed(expert), True), labelled(closed(non_expert), False)])
 
 
-def source_kind(spec):
-    """What a source holds, from its name: medium-expert, expert, medium, random, cloned, human, policy."""
-    if spec.startswith("random:"):
-        return "random"
-    name = os.path.basename(spec.partition(":")[2] or spec).lower().replace("-", "_")
-    for kind, words in (("medium-expert", ("medium_expert",)), ("cloned", ("cloned", "bc_combined")),
-                        ("expert", ("expert",)), ("medium", ("medium",)), ("random", ("random",)),
-                        ("human", ("human",))):
-        if any(w in name for w in words):
-            return kind
-    return "policy" if spec.startswith("policy:") else "custom"
+def medium_expert_halves(rewards, split):
+    """A D4RL medium-expert file's (expert rows, medium rows): the two files it was made of, split at
+    row `split`; the half with the higher mean reward is the expert half."""
+    halves = [slice(0, split), slice(split, len(rewards))]
+    return sorted(halves, key=lambda rows: -float(np.mean(rewards[rows])))
 
 
-def one_line(exc):
-    return " ".join(str(exc).split()) or type(exc).__name__
+def closed(data):
+    """The arrays with the last transition marked as a trajectory end (a cut) unless it is terminal."""
+    data = dict(data, timeouts=np.array(data["timeouts"], bool))
+    if len(data["timeouts"]):
+        data["timeouts"][-1] = not data["terminals"][-1]
+    return data
 
 
-def sha256(path):
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
-
-
-def n_rows(data):
-    return len(data["rewards"])
-
-
-class Progress:
-    """Prints `label: 30% (n/total ...)` to stderr at every 10 % of `total`."""
-
-    def __init__(self, label, total, unit=""):
-        self.label, self.total, self.unit, self.shown, self.t0 = label, total, unit, 0, time.time()
-
-    def __call__(self, done):
-        tenth = done * 10 // self.total if self.total else 0
-        if tenth > self.shown:
-            self.shown = tenth
-            print(f"{self.label}: {tenth * 10}% ({done:,}/{self.total:,}{self.unit}, "
-                  f"{time.time() - self.t0:.0f} s)", file=sys.stderr, flush=True)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Sources
+def labelled(data, expert):
+    return dict(data, is_expert=np.full(n_rows(data), expert, bool))
 
 
 def qlearning_transitions(observations, actions, rewards, terminals, timeouts=None,
                           next_observations=None, max_episode_steps=None):
-    """D4RL's `qlearning_dataset` rule (d4rl/__init__.py), which gives the paper's sizes (Tables 3-4):
+    """D4RL's `qlearning_dataset` rule (d4rl/__init__.py), which gives the paper's N (Tables 3-4):
     for i in 0..N-2 the transition is (obs[i], a[i], r[i], obs[i+1]), and rows where the episode hit
     its time limit are skipped: `timeouts[i]`, or, for files without `timeouts`, D4RL's step counter
     reaching `max_episode_steps - 1`. As in D4RL the counter restarts at 0 on a terminal row and that
@@ -205,13 +197,13 @@ def qlearning_transitions(observations, actions, rewards, terminals, timeouts=No
     transition k without termination (the next kept row is not i+1, or k is the last one)."""
     n = len(rewards)
     if n < 2:
-        raise UserError(f"a D4RL file needs at least 2 rows, this one has {n}; check the file")
+        raise UsageError(f"a D4RL file needs at least 2 rows, this one has {n}; check the file")
     terminals = np.asarray(terminals).reshape(-1).astype(bool)
     if timeouts is not None:
         keep = ~np.asarray(timeouts).reshape(-1).astype(bool)[: n - 1]
     else:
         if not max_episode_steps:
-            raise UserError("the file has no 'timeouts' and the episode limit is unknown; pass --task")
+            raise UsageError("the file has no 'timeouts' and the episode limit is unknown; pass --task")
         keep = np.ones(n - 1, dtype=bool)
         step, term = 0, terminals.tolist()
         for i in range(n - 1):
@@ -232,63 +224,269 @@ def qlearning_transitions(observations, actions, rewards, terminals, timeouts=No
             "terminals": done, "timeouts": stops & ~done}
 
 
+# ---------------------------------------------------------------------------------------------------
+# From the flags to the sources and one dataset
+
+
+def recipe(args):
+    """(expert spec, non-expert spec, mode, ratio, part, setting name, task) from the flags."""
+    if args.paper:
+        if args.expert or args.non_expert or args.setting or args.ratio is not None:
+            raise UsageError("--paper sets the sources and the setting; drop --expert/--non-expert/--setting/--ratio")
+        task, code = args.paper[0].lower(), args.paper[1].upper()
+        task = TASK_ALIASES.get(task, task)
+        ok = task in MUJOCO and (code.startswith("ER") or code == "EM") or task in ADROIT and code.startswith("EC")
+        if task not in TASKS or code not in SETTINGS or not ok:
+            raise UsageError(f"the paper has no setting {args.paper[0]} {args.paper[1]}; use hopper/walker2d/"
+                             "halfcheetah with ER1/ER3/ER5/ER7/EM or door/hammer/pen/relocate with EC1/EC3/EC5/EC7")
+        kind, ratio, part = SETTINGS[code]
+        if args.local:
+            if task not in MUJOCO:
+                raise UsageError(f"--local has bundled policies for {', '.join(MUJOCO)} only; "
+                                 f"use --paper {task} {code}")
+            expert = local_policy(args.experts_dir, task, "expert")
+            other = local_policy(args.experts_dir, task, "medium") if code == "EM" else f"random:{TASKS[task].env_id}"
+        elif code == "EM":  # Appendix A: the D4RL medium-expert file is the EM dataset
+            expert, other = f"d4rl-v0:{task}_medium_expert", None
+        else:
+            expert, other = f"d4rl-v0:{task}_expert", f"d4rl-v0:{task}_{kind}"
+    else:
+        if args.local:
+            raise UsageError("--local goes with --paper TASK SETTING; add --paper")
+        if not args.expert:
+            raise UsageError("no source given; pass --expert SRC (and --non-expert SRC), or --paper TASK SETTING")
+        if args.setting is None and args.ratio is None:
+            raise UsageError("no setting given; pass --setting (ER3, EC5, EM, ...) or --ratio R")
+        expert, other, task = args.expert, args.non_expert, args.task
+        if args.setting:
+            kind, ratio, part = SETTINGS[args.setting]
+        else:
+            ratio, kind, part = args.ratio, source_kind(other) if other else None, None
+            if not 0 <= ratio <= 1:
+                raise UsageError(f"ratio {float(ratio):g} is outside [0, 1]; pass a fraction such as 0.3")
+        if ratio and not other:
+            raise UsageError("a ratio above 0 needs a second source; pass --non-expert SRC")
+        if args.setting == "EM" and not other and source_kind(expert) != "medium-expert" \
+                and not expert.startswith("npz:"):
+            raise UsageError("EM needs expert and medium data; pass --non-expert SRC (the medium data) "
+                             "or a D4RL medium-expert file as --expert")
+    task = args.task or task
+    if ratio is None:
+        return expert, other, "concat", None, None, "expert-medium", task
+    if ratio == 0:
+        return expert, None, "replace", ratio, None, source_kind(expert), task
+    part = args.non_expert_part or part or ("last" if kind == "cloned" else "first")
+    pct = ratio * 100
+    pct = int(pct) if pct.denominator == 1 else float(pct)
+    return expert, other, "replace", ratio, part, f"expert-{kind}-{pct:g}", task
+
+
+def local_policy(folder, task, level):
+    path = os.path.join(folder, f"{task}_{level}.pt")
+    if not os.path.isfile(path):
+        env_id = TASKS[task].env_id
+        raise UsageError(f"the bundled policy {path} is not there yet; train it with `python experts/train_expert.py "
+                         f"--env-id {env_id} --seed 1` then `python experts/train_expert.py --pick-{level} "
+                         f"runs/expert-{env_id}-s1 --out {path}`, or pass --expert policy:PATH")
+    return f"policy:{path}"
+
+
+def build(args):
+    """Load the sources, apply the paper's rule and return (arrays, metadata)."""
+    expert_spec, other_spec, mode, ratio, part, setting, given_task = recipe(args)
+    # A generated expert (random:/policy:) has N = --size; only the N - n kept are rolled out.
+    generated = expert_spec.split(":")[0] in ("random", "policy")
+    n_total = args.size if generated and mode == "replace" else None
+    expert = load_source(expert_spec, "expert", split_counts(n_total, ratio)[0] if n_total else args.size,
+                         args.seed, given_task, args)
+    task = given_task or expert.task
+    env_id = args.env_id or expert.env_id
+    if env_id is None:
+        raise UsageError(f"cannot tell the task of {expert_spec}; pass --task or --env-id")
+    task = task or infer_task(env_id)
+    # Actions within the env's bounds ([-1, 1] for all seven tasks; an unknown --env-id fails here).
+    low, high = (-1.0, 1.0) if env_id in {t.env_id for t in TASKS.values()} else env_spaces(env_id)[2:]
+    ref = expert.ref or ((TASKS[task].ref_min, TASKS[task].ref_max) if task else None)
+    if ref is None:
+        raise UsageError(f"no D4RL reference scores for {env_id}; pass --task (one of {', '.join(TASKS)})")
+
+    sources, other, n_other = [expert], None, 0
+    if mode == "replace" and other_spec:
+        n_other = split_counts(n_total or n_rows(expert.data), ratio)[1]
+    if other_spec and (mode == "concat" or n_other):
+        size = args.non_expert_size or (n_other if mode == "replace" else args.size)
+        other = load_source(other_spec, "non-expert", size, args.seed + 1, given_task, args,
+                            same_env_as=(expert.env_id or env_id, expert_spec))
+        sources.append(other)
+
+    # Same dims across sources, and the task's own dims where the env is the task's.
+    def dims(d):
+        return d["observations"].shape[1], d["actions"].shape[1]
+    if task and env_id == TASKS[task].env_id:
+        want, whose = (TASKS[task].obs_dim, TASKS[task].act_dim), f"{task} ({env_id})"
+    else:
+        want, whose = dims(expert.data), f"the expert source {expert_spec}"
+    for s in sources:
+        if dims(s.data) != want:
+            raise UsageError(f"{s.info['spec']} has obs/act dims {'/'.join(map(str, dims(s.data)))} but "
+                             f"{whose} has {want[0]}/{want[1]}; use sources of the same task")
+
+    if mode == "concat":
+        data = mix_concat(expert.data, other.data) if other else expert.data
+        if "is_expert" not in data:
+            raise UsageError(f"{expert_spec} carries no expert labels; pass --non-expert SRC for EM")
+    elif other is None and "is_expert" in expert.data and ratio == 0:
+        data = expert.data  # one source that labels its own data (npz, D4RL medium-expert file)
+    else:
+        data = mix_replace(expert.data, other.data if other else None, ratio, part, n_total)
+
+    # D4RL data may overshoot the bounds; the simulator clips controls anyway, so we clip too and count
+    # it (a deviation from D4RL, which does not).
+    clipped = int(np.sum((data["actions"] < low) | (data["actions"] > high)))
+    if clipped:
+        print(f"warning: clipped {clipped:,} action entries to the action bounds of {env_id}", file=sys.stderr)
+        data["actions"] = np.clip(data["actions"], low, high).astype(np.float32)
+
+    if not n_rows(data):
+        raise UsageError("the dataset would hold no transitions; check the sources and the ratio")
+    n, n_exp = n_rows(data), int(data["is_expert"].sum())
+    used = {"expert": n_exp, "non-expert": n - n_exp}
+    for s in sources:
+        s.info["transitions"] = used[s.info["role"]] if other else n
+    meta = {"format": FORMAT, "env_id": env_id, "task": task, "ref_min_score": float(ref[0]),
+            "ref_max_score": float(ref[1]), "setting": setting,
+            "ratio": float(ratio) if ratio is not None else used["non-expert"] / n,
+            "counts": {"total": n, "expert": n_exp, "non_expert": n - n_exp},
+            "average_reward": float(np.mean(data["rewards"], dtype=np.float64)),
+            "sources": [s.info for s in sources], "seed": args.seed, "non_expert_part": part,
+            "clipped_actions": clipped, "tool": "make_contaminated.py", "version": VERSION,
+            "libraries": library_versions()}
+    return data, meta
+
+
+# ===================================================================================================
+# Sources: each gives the format's arrays ("is_expert" only where the source labels its own data)
+
+
+class Source(NamedTuple):
+    data: dict
+    info: dict  # metadata entry: role, spec, sha256, ...
+    env_id: str = None  # the env the data is of: recorded by the source, else its task's env
+    task: str = None
+    ref: tuple = None  # (ref_min_score, ref_max_score) from the source's own metadata
+
+
+def load_source(spec, role, size, seed, task, args, same_env_as=None):
+    """One source SRC (see SOURCE_TYPES) as a Source; `args` gives --policy-noise, --d4rl-mirror and
+    --medium-expert-split. `same_env_as` = (env_id, spec) of the expert source: a source of another
+    env is refused (before any rollout), so two envs' data never mix."""
+    scheme, sep, rest = spec.partition(":")
+    if not sep or not rest:
+        raise UsageError(f"bad source {spec!r}; use {SOURCE_TYPES}")
+
+    def check_env(env):
+        want, whose = same_env_as or (None, None)
+        if env and want and env != want:
+            raise UsageError(f"the sources come from different envs: expert {whose} from {want}, {role} {spec} "
+                             f"from {env}; use sources of one env (or, if a file's metadata names the wrong "
+                             "env_id, fix that file)")
+
+    info, env_id, ref, file = {"role": role, "spec": spec}, None, None, None
+    if scheme in ("d4rl", "d4rl-v0"):
+        file = rest if scheme == "d4rl" else d4rl_v0_file(rest, args.d4rl_mirror)
+        task = task or infer_task(os.path.basename(file), rest)
+        data, extra = read_d4rl(file, task, args.medium_expert_split)
+    elif scheme == "minari":
+        data, extra, env_id, ref = read_minari(rest)
+    elif scheme == "npz":
+        file = rest
+        data, extra, env_id, ref = read_npz(rest)
+    elif scheme == "random":
+        env_id = rest
+        env_spaces(env_id)  # an unknown env fails here, with its own message
+        check_env(env_id)
+        data, extra = rollout(rest, size, seed, label=f"{role} {spec}")
+        extra.update(seed=seed)
+    elif scheme == "policy":
+        file = rest
+        header, act = load_policy(rest)
+        env_id = header.pop("env_id")
+        dims = env_spaces(env_id)[:2]
+        if dims != (header["obs_dim"], header["act_dim"]):
+            raise UsageError(f"{rest} is for obs/act dims {header['obs_dim']}/{header['act_dim']} but {env_id} has "
+                             f"{dims[0]}/{dims[1]}; use the policy of this env")
+        check_env(env_id)
+        # A policy file may name the noise it keeps its return under (rollout_noise; bundled Hopper: 0.05).
+        file_noise = header.pop("rollout_noise")
+        if args.policy_noise is None and not (file_noise >= 0 and math.isfinite(file_noise)):
+            raise UsageError(f"{rest} carries rollout_noise {file_noise}, not a std >= 0; pass --policy-noise "
+                             "or write the file again with train_expert.py --rollout-noise")
+        policy_noise = file_noise if args.policy_noise is None else args.policy_noise
+        data, extra = rollout(env_id, size, seed, act, policy_noise, header["max_action"], f"{role} {spec}")
+        extra.update(header, env_id=env_id, seed=seed, policy_noise=policy_noise)
+    else:
+        raise UsageError(f"unknown source type {scheme!r} in {spec!r}; "
+                         "use d4rl, d4rl-v0, minari, npz, random or policy")
+    task = task or infer_task(env_id, os.path.basename(rest))
+    env_id = env_id or (TASKS[task].env_id if task else None)
+    check_env(env_id)
+    data = check_dataset(data, spec, labels=scheme == "npz" or "is_expert" in data)
+    if file is not None:
+        info["sha256"] = sha256(file)
+    info.update(extra, available=n_rows(data))
+    return Source(data, info, env_id, task, ref)
+
+
 def read_d4rl(path, task=None, medium_expert_split=MEDIUM_EXPERT_SPLIT):
     """A D4RL HDF5 file (v0, v1 or v2), read with h5py only: observations, actions, rewards, terminals
     and, where present, timeouts and next_observations. Nothing else is read (v1/v2 scalar metadata/*
-    keys and infos/* are skipped); float64 arrays become float32.
-
-    A medium-expert file (by name) is split at row `medium_expert_split` into its two source files,
-    each converted on its own (so the row where they meet, whose next observation belongs to the other
-    file, is dropped like any file's last row); the half with the higher mean reward is labelled
-    expert and comes first. D4RL stores no such label: this is our rule (docs/datasets.md)."""
+    keys and infos/* are skipped); float64 arrays become float32. A medium-expert file (by name) is
+    converted as its two halves (medium_expert_halves), so the row where they meet, whose next
+    observation belongs to the other file, is dropped like any file's last row."""
     import h5py
 
     if not os.path.isfile(path):
-        raise UserError(f"no such file: {path}; check the path, or use d4rl-v0:NAME to download the paper's files")
+        raise UsageError(f"no such file: {path}; check the path, or use d4rl-v0:NAME to download the paper's files")
     try:
         with h5py.File(path, "r") as f:
             missing = [k for k in ("observations", "actions", "rewards", "terminals")
                        if not isinstance(f.get(k), h5py.Dataset)]
             if missing:
-                raise UserError(f"{path} has no {', '.join(repr(k) for k in missing)}; "
-                                "a D4RL file needs observations, actions, rewards and terminals")
+                raise UsageError(f"{path} has no {', '.join(repr(k) for k in missing)}; "
+                                 "a D4RL file needs observations, actions, rewards and terminals")
             raw = {k: f[k][()] for k in ("observations", "actions", "rewards", "terminals",
                                          "timeouts", "next_observations")
                    if isinstance(f.get(k), h5py.Dataset)}
     except (OSError, ValueError, TypeError) as e:
-        raise UserError(f"cannot read {path} as a D4RL HDF5 file ({one_line(e)}); download it again")
+        raise UsageError(f"cannot read {path} as a D4RL HDF5 file ({one_line(e)}); download it again")
     n = len(raw["rewards"])
     obs, act = raw["observations"], raw["actions"]
     for k, v in raw.items():
         ok = v.ndim == 2 if k in ("observations", "actions", "next_observations") else v.size == n
         if not ok or len(v) != n or (k == "next_observations" and v.shape != obs.shape):
-            raise UserError(f"{path}: '{k}' has shape {v.shape}, expected {n} rows like 'rewards'; check the file")
+            raise UsageError(f"{path}: '{k}' has shape {v.shape}, expected {n} rows like 'rewards'; check the file")
     if not (np.issubdtype(obs.dtype, np.number) and np.issubdtype(act.dtype, np.number)):
-        raise UserError(f"{path}: observations/actions are not numeric; check the file")
+        raise UsageError(f"{path}: observations/actions are not numeric; check the file")
     task = task or infer_task(os.path.basename(path))
-    limit = TASKS[task].limit if task else None
 
     def convert(rows):
         return qlearning_transitions(*(raw[k][rows] for k in ("observations", "actions", "rewards", "terminals")),
                                      timeouts=raw["timeouts"][rows] if "timeouts" in raw else None,
                                      next_observations=raw["next_observations"][rows]
                                      if "next_observations" in raw else None,
-                                     max_episode_steps=limit)
+                                     max_episode_steps=TASKS[task].limit if task else None)
 
     info = {"path": os.path.abspath(path), "rows": n}
     if source_kind(os.path.basename(path)) != "medium-expert":
         return convert(slice(None)), info
     s = medium_expert_split
     if not 0 < s < n - 1:
-        raise UserError(f"{path} has {n:,} rows, cannot split a medium-expert file at row {s:,}; "
-                        "pass --medium-expert-split ROWS")
-    halves = [(slice(0, s), float(np.mean(raw["rewards"][:s]))), (slice(s, n), float(np.mean(raw["rewards"][s:])))]
-    (e_rows, _), (m_rows, _) = sorted(halves, key=lambda h: -h[1])
-    expert, medium = convert(e_rows), convert(m_rows)
-    data = mix_concat(expert, medium)
+        raise UsageError(f"{path} has {n:,} rows, cannot split a medium-expert file at row {s:,}; "
+                         "pass --medium-expert-split ROWS")
+    e_rows, m_rows = medium_expert_halves(raw["rewards"], s)
     info.update(is_expert_rule=f"rows {e_rows.start:,}..{e_rows.stop - 1:,} (higher mean reward) are expert; "
                                f"split at row {s:,}")
-    return data, info
+    return mix_concat(convert(e_rows), convert(m_rows)), info
 
 
 def d4rl_v0_file(name, mirror=None):
@@ -296,7 +494,7 @@ def d4rl_v0_file(name, mirror=None):
     (default ~/.d4rl/datasets, D4RL's own cache) from D4RL's server or `mirror` (same layout)."""
     key = name.lower().removesuffix("-v0").replace("-", "_")
     if key not in D4RL_V0:
-        raise UserError(f"unknown D4RL v0 dataset '{name}'; known: {', '.join(sorted(D4RL_V0))}")
+        raise UsageError(f"unknown D4RL v0 dataset '{name}'; known: {', '.join(sorted(D4RL_V0))}")
     folder = os.path.expanduser(os.environ.get("D4RL_DATASET_DIR", os.path.join("~", ".d4rl", "datasets")))
     path = os.path.join(folder, os.path.basename(D4RL_V0[key]))
     if os.path.isfile(path):
@@ -304,28 +502,21 @@ def d4rl_v0_file(name, mirror=None):
     url = (mirror or D4RL_URL).rstrip("/") + "/" + D4RL_V0[key]
     hint = (f"download {url} by hand to {path} (or anywhere, then pass d4rl:PATH), "
             "or point --d4rl-mirror / D4RL_MIRROR at a copy")
-    tmp = None
-    try:
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-        with os.fdopen(fd, "wb") as out, urllib.request.urlopen(url, timeout=60) as resp:
+    try:  # kept only when complete and an HDF5 file
+        with atomic_write(path) as out, urllib.request.urlopen(url, timeout=60) as resp:
             total = int(resp.headers.get("Content-Length") or 0)
             progress, done = Progress(f"downloading {url}", total, " bytes"), 0
             while chunk := resp.read(1 << 20):
                 out.write(chunk)
                 done += len(chunk)
                 progress(done)
-        if total and done != total:
-            raise OSError(f"got {done:,} of {total:,} bytes")
-        with open(tmp, "rb") as f:
-            if f.read(8) != b"\x89HDF\r\n\x1a\n":
+            if total and done != total:
+                raise OSError(f"got {done:,} of {total:,} bytes")
+            out.seek(0)
+            if out.read(8) != b"\x89HDF\r\n\x1a\n":
                 raise OSError("the answer is not an HDF5 file")
-        os.replace(tmp, path)
     except (OSError, ValueError) as e:  # URLError and HTTPError are OSErrors
-        raise UserError(f"could not download {url} ({one_line(e)}); {hint}")
-    finally:
-        if tmp and os.path.exists(tmp):
-            os.remove(tmp)
+        raise UsageError(f"could not download {url} ({one_line(e)}); {hint}")
     return path
 
 
@@ -335,26 +526,26 @@ def read_minari(dataset_id):
     try:
         import minari
     except ImportError:
-        raise UserError("minari is not installed; pip install 'minari[hdf5,hf]==0.5.4' pillow")
+        raise UsageError("minari is not installed; pip install 'minari[hdf5,hf]==0.5.4' pillow")
     try:
         ds = minari.load_dataset(dataset_id, download=True)
         parts = []
         for ep in ds.iterate_episodes():
             if not isinstance(ep.observations, np.ndarray) or not isinstance(ep.actions, np.ndarray):
-                raise UserError(f"minari:{dataset_id} has dict or tuple observations/actions; "
-                                "only flat Box spaces fit this format")
+                raise UsageError(f"minari:{dataset_id} has dict or tuple observations/actions; "
+                                 "only flat Box spaces fit this format")
+            term = np.asarray(ep.terminations, bool)
             parts.append(closed({"observations": ep.observations[:-1], "actions": ep.actions,
                                  "rewards": ep.rewards, "next_observations": ep.observations[1:],
-                                 "terminals": np.asarray(ep.terminations, bool),
-                                 "timeouts": np.asarray(ep.truncations, bool) & ~np.asarray(ep.terminations, bool)}))
+                                 "terminals": term, "timeouts": np.asarray(ep.truncations, bool) & ~term}))
         meta = dict(ds.storage.metadata)
-    except UserError:
+    except UsageError:
         raise
     except Exception as e:  # minari raises many kinds (FileNotFoundError, ValueError, hub errors)
-        raise UserError(f"cannot load minari:{dataset_id} ({one_line(e)}); check the id "
-                        "(e.g. mujoco/walker2d/expert-v0) and that downloads need minari[hf]")
+        raise UsageError(f"cannot load minari:{dataset_id} ({one_line(e)}); check the id "
+                         "(e.g. mujoco/walker2d/expert-v0) and that downloads need minari[hf]")
     if not parts:
-        raise UserError(f"minari:{dataset_id} holds no episodes; use another dataset")
+        raise UsageError(f"minari:{dataset_id} holds no episodes; use another dataset")
     env_id = None
     for key in ("eval_env_spec", "env_spec"):
         try:
@@ -372,25 +563,24 @@ def read_minari(dataset_id):
 def read_npz(path):
     """A file in this format, e.g. one written earlier or by a user from their own data."""
     if not os.path.isfile(path):
-        raise UserError(f"no such file: {path}; check the path")
+        raise UsageError(f"no such file: {path}; check the path")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
     except Exception as e:  # zipfile.BadZipFile, ValueError (object arrays), OSError
-        raise UserError(f"cannot read {path} as .npz ({one_line(e)}); write it with np.savez_compressed, "
-                        "no object arrays")
+        raise UsageError(f"cannot read {path} as .npz ({one_line(e)}); write it with np.savez_compressed, "
+                         "no object arrays")
     try:
         meta = json.loads(str(arrays.pop("metadata")))
         if not isinstance(meta, dict):
             raise ValueError("not a JSON object")
     except (KeyError, ValueError) as e:
-        raise UserError(f"{path} has no readable 'metadata' ({one_line(e)}); add a 0-d JSON string array "
-                        "np.array(json.dumps(meta)) (docs/datasets.md)")
+        raise UsageError(f"{path} has no readable 'metadata' ({one_line(e)}); add a 0-d JSON string array "
+                         "np.array(json.dumps(meta)) (docs/datasets.md)")
     if meta.get("format") != FORMAT:
-        raise UserError(f"{path}: metadata format is {meta.get('format')!r}, not {FORMAT!r}; see docs/datasets.md")
-    data = check_dataset(arrays, path)
+        raise UsageError(f"{path}: metadata format is {meta.get('format')!r}, not {FORMAT!r}; see docs/datasets.md")
     ref = (meta["ref_min_score"], meta["ref_max_score"]) if meta.get("ref_max_score") is not None else None
-    return data, {"path": os.path.abspath(path), "setting": meta.get("setting")}, meta.get("env_id"), ref
+    return arrays, {"path": os.path.abspath(path), "setting": meta.get("setting")}, meta.get("env_id"), ref
 
 
 def make_env(env_id):
@@ -402,9 +592,16 @@ def make_env(env_id):
             gym.register_envs(gymnasium_robotics)
         return gym.make(env_id)
     except ImportError:
-        raise UserError(f"env {env_id} needs gymnasium-robotics; pip install 'gymnasium-robotics<=1.4.2'")
+        raise UsageError(f"env {env_id} needs gymnasium-robotics; pip install 'gymnasium-robotics<=1.4.2'")
     except Exception as e:  # gymnasium.error.NameNotFound and friends
-        raise UserError(f"unknown env {env_id!r} ({one_line(e)}); use a gymnasium id such as Walker2d-v5")
+        raise UsageError(f"unknown env {env_id!r} ({one_line(e)}); use a gymnasium id such as Walker2d-v5")
+
+
+def env_spaces(env_id):
+    """(obs_dim, act_dim, action low, action high) of a gymnasium env."""
+    env = make_env(env_id)
+    env.close()
+    return env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low, env.action_space.high
 
 
 def load_policy(path):
@@ -414,16 +611,16 @@ def load_policy(path):
     import torch.nn as nn
 
     if not os.path.isfile(path):
-        raise UserError(f"no such policy file: {path}; check the path")
+        raise UsageError(f"no such policy file: {path}; check the path")
     try:
         p = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as e:  # pickle errors, RuntimeError, zipfile errors
-        raise UserError(f"cannot read {path} as a policy.pt file ({one_line(e)}); write it with "
-                        "experts/train_expert.py or a trainer")
+        raise UsageError(f"cannot read {path} as a policy.pt file ({one_line(e)}); write it with "
+                         "experts/train_expert.py or a trainer")
     if not isinstance(p, dict) or p.get("format") != "policy-v1":
         fmt = p.get("format") if isinstance(p, dict) else type(p).__name__
-        raise UserError(f"{path} is not a policy-v1 file (format {fmt!r}); write it with "
-                        "experts/train_expert.py or a trainer")
+        raise UsageError(f"{path} is not a policy-v1 file (format {fmt!r}); write it with "
+                         "experts/train_expert.py or a trainer")
     try:
         obs_dim, act_dim, hidden = int(p["obs_dim"]), int(p["act_dim"]), [int(h) for h in p["hidden"]]
         out = {"tanh": act_dim, "tanh_gaussian": 2 * act_dim}[p["output"]]
@@ -438,7 +635,7 @@ def load_policy(path):
                   "max_action": float(p["max_action"]), "algo": str(p.get("algo")), "output": p["output"],
                   "rollout_noise": float(p.get("rollout_noise", DEFAULT_POLICY_NOISE))}
     except (KeyError, ValueError, TypeError, RuntimeError) as e:
-        raise UserError(f"{path} is a broken policy-v1 file ({one_line(e)}); write it again")
+        raise UsageError(f"{path} is a broken policy-v1 file ({one_line(e)}); write it again")
     # One rollout step = one env step + this small numpy forward (a torch call per step costs ~5x more).
     weights = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy())
                for m in net if isinstance(m, nn.Linear)]
@@ -494,308 +691,60 @@ def rollout(env_id, size, seed, policy=None, noise=0.0, max_action=1.0, label="r
     return closed(d), {"episodes": episodes}
 
 
-def load_source(spec, role="expert", *, size=1_000_000, seed=0, task=None, policy_noise=None,
-                d4rl_mirror=None, medium_expert_split=MEDIUM_EXPERT_SPLIT):
-    """One source SRC = `d4rl:PATH`, `d4rl-v0:NAME`, `minari:ID`, `npz:PATH`, `random:ENV_ID` or
-    `policy:PATH`, as a Source (arrays of the format + its metadata entry)."""
-    scheme, sep, rest = spec.partition(":")
-    if not sep or not rest:
-        raise UserError(f"bad source {spec!r}; use d4rl:PATH, d4rl-v0:NAME, minari:ID, npz:PATH, "
-                        "random:ENV_ID or policy:PATH")
-    info, env_id, ref, file = {"role": role, "spec": spec}, None, None, None
-    if scheme in ("d4rl", "d4rl-v0"):
-        file = rest if scheme == "d4rl" else d4rl_v0_file(rest, d4rl_mirror)
-        task = task or infer_task(os.path.basename(file), rest)
-        data, extra = read_d4rl(file, task, medium_expert_split)
-    elif scheme == "minari":
-        data, extra, env_id, ref = read_minari(rest)
-    elif scheme == "npz":
-        file = rest
-        data, extra, env_id, ref = read_npz(rest)
-    elif scheme == "random":
-        env_id = rest
-        data, extra = rollout(rest, size, seed, label=f"{role} {spec}")
-        extra.update(seed=seed)
-    elif scheme == "policy":
-        file = rest
-        header, act = load_policy(rest)
-        env_id = header.pop("env_id")
-        # A policy file may name the noise it keeps its return under (rollout_noise; bundled Hopper: 0.05).
-        file_noise = header.pop("rollout_noise")
-        if policy_noise is None and not (file_noise >= 0 and math.isfinite(file_noise)):
-            raise UserError(f"{rest} carries rollout_noise {file_noise}, not a std >= 0; pass --policy-noise "
-                            "or write the file again with train_expert.py --rollout-noise")
-        policy_noise = file_noise if policy_noise is None else policy_noise
-        data, extra = rollout(env_id, size, seed, act, policy_noise, header["max_action"], f"{role} {spec}")
-        if data["observations"].shape[1] != header["obs_dim"] or data["actions"].shape[1] != header["act_dim"]:
-            raise UserError(f"{rest} is for obs/act dims {header['obs_dim']}/{header['act_dim']} but "
-                            f"{env_id} has {data['observations'].shape[1]}/{data['actions'].shape[1]}; "
-                            "use the policy of this env")
-        extra.update(header, env_id=env_id, seed=seed, policy_noise=policy_noise)
-    else:
-        raise UserError(f"unknown source type {scheme!r} in {spec!r}; use d4rl, d4rl-v0, minari, npz, random or policy")
-    if file is not None:
-        info["sha256"] = sha256(file)
-    info.update(extra, available=n_rows(data))
-    data = check_dataset(data, spec, labels="is_expert" in data)
-    return Source(data, info, env_id, task or infer_task(env_id, os.path.basename(rest)), ref)
+# ===================================================================================================
+# Infrastructure: the format, writing, errors, small helpers, main
 
 
-# ---------------------------------------------------------------------------------------------------
-# Mixing
+class UsageError(Exception):
+    """Bad input: main() prints `error: <message>` as one line and exits with 2."""
 
 
-def split_counts(total, ratio):
-    """(n_expert, n_non_expert) with n_non_expert = floor(ratio * total), computed exactly: the paper's
-    counts (Tables 3-4) come out, e.g. hopper 999,034 at 0.3 -> 299,710. A float ratio is read by its
-    decimal repr (0.3 -> 3/10), so floor(0.29 * 100) is 29, not float's 28."""
-    r = ratio if isinstance(ratio, Fraction) else Fraction(str(ratio))
-    if not 0 <= r <= 1:
-        raise UserError(f"ratio {float(r):g} is outside [0, 1]; pass a fraction such as 0.3")
-    n = math.floor(r * total)
-    return total - n, n
-
-
-def take(data, rows):
-    return {k: v[rows] for k, v in data.items()}
-
-
-def closed(data):
-    """The arrays with the last transition marked as a trajectory end (a cut) unless it is terminal."""
-    data = dict(data, timeouts=np.array(data["timeouts"], bool))
-    if len(data["timeouts"]):
-        data["timeouts"][-1] = not data["terminals"][-1]
-    return data
-
-
-def concat(parts):
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
-def labelled(data, expert):
-    return dict(data, is_expert=np.full(n_rows(data), expert, bool))
-
-
-def mix_replace(expert, non_expert, ratio, part="first", total=None):
-    """Replace mode (ER, EC; Appendix A): N = expert size, n = floor(ratio N); keep the expert's first
-    N - n transitions and append the non-expert's first n (random, as in the paper) or last n (cloned,
-    as the authors' code does). The last kept expert transition is marked as a cut. `total` gives N
-    where the expert holds only the N - n transitions kept (a rollout need not make the rest)."""
-    n_exp, n_non = split_counts(n_rows(expert) if total is None else total, ratio)
-    if n_rows(expert) < n_exp:
-        raise UserError(f"the expert source has {n_rows(expert):,} transitions, {n_exp:,} are needed; "
-                        "use a larger expert source")
-    have = 0 if non_expert is None else n_rows(non_expert)
-    if have < n_non:
-        raise UserError(f"the non-expert source has {have:,} transitions, {n_non:,} are needed; "
-                        "use a larger non-expert source or a smaller ratio")
-    rows = slice(have - n_non, have) if part == "last" else slice(0, n_non)
-    parts = [labelled(closed(take(expert, slice(0, n_exp))), True)]
-    if n_non:
-        parts.append(labelled(closed(take(non_expert, rows)), False))
-    return concat(parts)
-
-
-def mix_concat(expert, non_expert):
-    """Concat mode (EM): all expert transitions, then all non-expert (medium) ones."""
-    return concat([labelled(closed(expert), True), labelled(closed(non_expert), False)])
-
-
-# ---------------------------------------------------------------------------------------------------
-# The format
+class ArgumentParser(argparse.ArgumentParser):
+    def error(self, message):  # argparse would print the usage block first; keep errors to one line
+        raise UsageError(f"{message}; see --help")
 
 
 def check_dataset(arrays, where, labels=True):
-    """The arrays of the format with their dtypes (float32, bool); shapes and values checked.
-    `labels=False`: a source's arrays, which need no is_expert."""
+    """A source's arrays of the format with their dtypes (float32, bool), shapes and values checked;
+    `labels=False`: without is_expert."""
     keys = FLOAT_KEYS + (BOOL_KEYS if labels else BOOL_KEYS[:2])
     missing = [k for k in keys if k not in arrays]
     if missing:
-        raise UserError(f"{where} has no {', '.join(missing)}; see docs/datasets.md for the format")
+        raise UsageError(f"{where} has no {', '.join(missing)}; see docs/datasets.md for the format")
     n = len(arrays["rewards"])
     data = {k: np.asarray(arrays[k], np.float32 if k in FLOAT_KEYS else bool) for k in keys}
     for k, v in data.items():
         want = 2 if k in ("observations", "actions", "next_observations") else 1
         if v.ndim != want or len(v) != n:
-            raise UserError(f"{where}: '{k}' has shape {v.shape}; expected {n} rows, {want}-D (docs/datasets.md)")
+            raise UsageError(f"{where}: '{k}' has shape {v.shape}; expected {n} rows, {want}-D (docs/datasets.md)")
     if data["observations"].shape != data["next_observations"].shape:
-        raise UserError(f"{where}: observations and next_observations differ in shape; fix the data")
+        raise UsageError(f"{where}: observations and next_observations differ in shape; fix the data")
     for k in FLOAT_KEYS:
         if not np.all(np.isfinite(data[k])):
-            raise UserError(f"{where}: '{k}' holds non-finite values (NaN or inf); clean the data first")
+            raise UsageError(f"{where}: '{k}' holds non-finite values (NaN or inf); clean the data first")
     return data
 
 
 def write_dataset(path, data, meta):
-    """np.savez_compressed to a temp file in the same folder, then os.replace: no half-written file
-    remains, also on an error or KeyboardInterrupt."""
-    data = check_dataset(data, path)
+    """The arrays of the format and the metadata JSON as one np.savez_compressed file, atomically."""
+    with atomic_write(path) as f:
+        np.savez_compressed(f, **{k: data[k] for k in FLOAT_KEYS + BOOL_KEYS}, metadata=np.array(json.dumps(meta)))
+
+
+@contextlib.contextmanager
+def atomic_write(path):
+    """A temp file in path's folder, renamed to `path` only when the block ends without an error: no
+    half-written file remains, also on KeyboardInterrupt."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **data, metadata=np.array(json.dumps(meta)))
+        with os.fdopen(fd, "w+b") as f:
+            yield f
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
-
-
-def stats_table(rows, non_expert_name="Non-expert"):
-    """The paper's Tables 3-4 layout: task, setting, total / expert / non-expert transitions, averaged reward."""
-    head = ["Task", "Setting", "Total transition", "Expert transition", f"{non_expert_name} transition",
-            "Averaged reward"]
-    body = [[r["task"], r["setting"], f"{r['total']:,}", f"{r['expert']:,}", f"{r['non_expert']:,}",
-             f"{r['average_reward']:.2f}"] for r in rows]
-    width = [max(len(x) for x in col) for col in zip(head, *body)]
-    return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, width)).rstrip() for line in [head, *body])
-
-
-# ---------------------------------------------------------------------------------------------------
-# main
-
-
-def recipe(args):
-    """(expert spec, non-expert spec, mode, ratio, part, setting name, task) from the flags."""
-    if args.paper:
-        if args.expert or args.non_expert or args.setting or args.ratio is not None:
-            raise UserError("--paper sets the sources and the setting; drop --expert/--non-expert/--setting/--ratio")
-        task, code = args.paper[0].lower(), args.paper[1].upper()
-        task = TASK_ALIASES.get(task, task)
-        ok = task in MUJOCO and (code.startswith("ER") or code == "EM") or task in ADROIT and code.startswith("EC")
-        if task not in TASKS or code not in SETTINGS or not ok:
-            raise UserError(f"the paper has no setting {args.paper[0]} {args.paper[1]}; use hopper/walker2d/"
-                            "halfcheetah with ER1/ER3/ER5/ER7/EM or door/hammer/pen/relocate with EC1/EC3/EC5/EC7")
-        kind, ratio, part = SETTINGS[code]
-        if args.local:
-            if task not in MUJOCO:
-                raise UserError(f"--local has bundled policies for {', '.join(MUJOCO)} only; use --paper {task} {code}")
-            expert = local_policy(args.experts_dir, task, "expert")
-            other = local_policy(args.experts_dir, task, "medium") if code == "EM" else f"random:{TASKS[task].env_id}"
-        elif code == "EM":  # Appendix A: the D4RL medium-expert file is the EM dataset
-            expert, other = f"d4rl-v0:{task}_medium_expert", None
-        else:
-            expert, other = f"d4rl-v0:{task}_expert", f"d4rl-v0:{task}_{kind}"
-    else:
-        if args.local:
-            raise UserError("--local goes with --paper TASK SETTING; add --paper")
-        if not args.expert:
-            raise UserError("no source given; pass --expert SRC (and --non-expert SRC), or --paper TASK SETTING")
-        if args.setting is None and args.ratio is None:
-            raise UserError("no setting given; pass --setting (ER3, EC5, EM, ...) or --ratio R")
-        expert, other, task = args.expert, args.non_expert, args.task
-        if args.setting:
-            kind, ratio, part = SETTINGS[args.setting]
-        else:
-            ratio, kind, part = args.ratio, source_kind(other) if other else None, None
-            if not 0 <= ratio <= 1:
-                raise UserError(f"ratio {float(ratio):g} is outside [0, 1]; pass a fraction such as 0.3")
-        if ratio and not other:
-            raise UserError("a ratio above 0 needs a second source; pass --non-expert SRC")
-        if args.setting == "EM" and not other and source_kind(expert) != "medium-expert" \
-                and not expert.startswith("npz:"):
-            raise UserError("EM needs expert and medium data; pass --non-expert SRC (the medium data) "
-                            "or a D4RL medium-expert file as --expert")
-    task = args.task or task
-    if ratio is None:
-        return expert, other, "concat", None, None, "expert-medium", task
-    if ratio == 0:
-        return expert, None, "replace", ratio, None, source_kind(expert), task
-    part = args.non_expert_part or part or ("last" if kind == "cloned" else "first")
-    pct = ratio * 100
-    pct = int(pct) if pct.denominator == 1 else float(pct)
-    return expert, other, "replace", ratio, part, f"expert-{kind}-{pct:g}", task
-
-
-def local_policy(folder, task, level):
-    path = os.path.join(folder, f"{task}_{level}.pt")
-    if not os.path.isfile(path):
-        env_id = TASKS[task].env_id
-        raise UserError(f"the bundled policy {path} is not there yet; train it with `python experts/train_expert.py "
-                        f"--env-id {env_id} --seed 1` then `python experts/train_expert.py --pick-{level} "
-                        f"runs/expert-{env_id}-s1 --out {path}`, or pass --expert policy:PATH")
-    return f"policy:{path}"
-
-
-def build(args):
-    """Load the sources, mix them and return (arrays, metadata)."""
-    expert_spec, other_spec, mode, ratio, part, setting, task = recipe(args)
-    opts = dict(seed=args.seed, task=task, policy_noise=args.policy_noise, d4rl_mirror=args.d4rl_mirror,
-                medium_expert_split=args.medium_expert_split)
-    # A generated expert (random:/policy:) has N = --size; only the N - n kept are rolled out.
-    generated = expert_spec.split(":")[0] in ("random", "policy")
-    n_total = args.size if generated and mode == "replace" else None
-    size = split_counts(n_total, ratio)[0] if n_total else args.size
-    expert = load_source(expert_spec, "expert", size=size, **opts)
-    task = task or expert.task
-    env_id = args.env_id or expert.env_id or (TASKS[task].env_id if task else None)
-    if env_id is None:
-        raise UserError(f"cannot tell the task of {expert_spec}; pass --task or --env-id")
-    task = task or infer_task(env_id)
-    if args.env_id and args.env_id not in {t.env_id for t in TASKS.values()}:
-        make_env(args.env_id).close()  # an unknown id fails here, with its one-line error
-    ref = expert.ref or ((TASKS[task].ref_min, TASKS[task].ref_max) if task else None)
-    if ref is None:
-        raise UserError(f"no D4RL reference scores for {env_id}; pass --task (one of {', '.join(TASKS)})")
-
-    sources, other, n_other = [expert], None, 0
-    if mode == "replace" and other_spec:
-        n_other = split_counts(n_total or n_rows(expert.data), ratio)[1]
-    if other_spec and (mode == "concat" or n_other):
-        size = args.non_expert_size or (n_other if mode == "replace" else args.size)
-        other = load_source(other_spec, "non-expert", size=size, **dict(opts, seed=args.seed + 1))
-        sources.append(other)
-
-    # Same dims across sources, and the task's own dims where the env is the task's.
-    def dims(d):
-        return d["observations"].shape[1], d["actions"].shape[1]
-    if task and env_id == TASKS[task].env_id:
-        want, whose = (TASKS[task].obs_dim, TASKS[task].act_dim), f"{task} ({env_id})"
-    else:
-        want, whose = dims(expert.data), f"the expert source {expert.info['spec']}"
-    for s in sources:
-        if dims(s.data) != want:
-            raise UserError(f"{s.info['spec']} has obs/act dims {'/'.join(map(str, dims(s.data)))} but "
-                            f"{whose} has {want[0]}/{want[1]}; use sources of the same task")
-
-    if mode == "concat":
-        data = mix_concat(expert.data, other.data) if other else expert.data
-        if "is_expert" not in data:
-            raise UserError(f"{expert_spec} carries no expert labels; pass --non-expert SRC for EM")
-    elif other is None and "is_expert" in expert.data and ratio == 0:
-        data = expert.data  # one source that labels its own data (npz, D4RL medium-expert file)
-    else:
-        data = mix_replace(expert.data, other.data if other else None, ratio, part, n_total)
-
-    # Actions within the env's bounds ([-1, 1] for all seven tasks). D4RL data may overshoot; the
-    # simulator clips controls anyway, so we clip too and count it (a deviation from D4RL, which does not).
-    if env_id in {t.env_id for t in TASKS.values()}:
-        low, high = -1.0, 1.0
-    else:
-        env = make_env(env_id)
-        low, high = env.action_space.low, env.action_space.high
-        env.close()
-    clipped = int(np.sum((data["actions"] < low) | (data["actions"] > high)))
-    if clipped:
-        print(f"warning: clipped {clipped:,} action entries to the action bounds of {env_id}", file=sys.stderr)
-        data["actions"] = np.clip(data["actions"], low, high).astype(np.float32)
-
-    if not n_rows(data):
-        raise UserError("the dataset would hold no transitions; check the sources and the ratio")
-    n_exp = int(data["is_expert"].sum())
-    used = {"expert": n_exp, "non-expert": n_rows(data) - n_exp}
-    for s in sources:
-        s.info["transitions"] = used[s.info["role"]] if other else n_rows(data)
-    meta = {"format": FORMAT, "env_id": env_id, "task": task, "ref_min_score": float(ref[0]),
-            "ref_max_score": float(ref[1]), "setting": setting,
-            "ratio": float(ratio) if ratio is not None else used["non-expert"] / n_rows(data),
-            "counts": {"total": n_rows(data), "expert": n_exp, "non_expert": n_rows(data) - n_exp},
-            "average_reward": float(np.mean(data["rewards"], dtype=np.float64)),
-            "sources": [s.info for s in sources], "seed": args.seed, "non_expert_part": part,
-            "clipped_actions": clipped, "tool": "make_contaminated.py", "version": VERSION,
-            "libraries": library_versions()}
-    return data, meta
 
 
 def library_versions():
@@ -812,31 +761,94 @@ def library_versions():
     return out
 
 
+def stats_table(meta):
+    """One row in the layout of the paper's Tables 3-4."""
+    kind = meta["setting"].split("-")[1] if meta["setting"].startswith("expert-") else "non-expert"
+    c = meta["counts"]
+    head = ["Task", "Setting", "Total transition", "Expert transition", f"{kind.capitalize()} transition",
+            "Averaged reward"]
+    row = [meta["task"] or meta["env_id"], meta["setting"], f"{c['total']:,}", f"{c['expert']:,}",
+           f"{c['non_expert']:,}", f"{meta['average_reward']:.2f}"]
+    width = [max(len(a), len(b)) for a, b in zip(head, row)]
+    return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, width)).rstrip() for line in (head, row))
+
+
+class Progress:
+    """Prints `label: 30% (n/total ...)` to stderr at every 10 % of `total`."""
+
+    def __init__(self, label, total, unit=""):
+        self.label, self.total, self.unit, self.shown, self.t0 = label, total, unit, 0, time.time()
+
+    def __call__(self, done):
+        tenth = done * 10 // self.total if self.total else 0
+        if tenth > self.shown:
+            self.shown = tenth
+            print(f"{self.label}: {tenth * 10}% ({done:,}/{self.total:,}{self.unit}, "
+                  f"{time.time() - self.t0:.0f} s)", file=sys.stderr, flush=True)
+
+
+def infer_task(*names):
+    """The task named in any of `names` (file names, dataset ids, env ids), else None."""
+    for name in names:
+        for token in re.split(r"[^a-z0-9]+", str(name or "").lower()):
+            token = token.removeprefix("adroithand")
+            token = TASK_ALIASES.get(token, token)
+            if token in TASKS:
+                return token
+    return None
+
+
+def source_kind(spec):
+    """What a source holds, from its name: medium-expert, expert, medium, random, cloned, human, policy."""
+    if spec.startswith("random:"):
+        return "random"
+    name = os.path.basename(spec.partition(":")[2] or spec).lower().replace("-", "_")
+    for kind, words in (("medium-expert", ("medium_expert",)), ("cloned", ("cloned", "bc_combined")),
+                        ("expert", ("expert",)), ("medium", ("medium",)), ("random", ("random",)),
+                        ("human", ("human",))):
+        if any(w in name for w in words):
+            return kind
+    return "policy" if spec.startswith("policy:") else "custom"
+
+
+def one_line(exc):
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def sha256(path):
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def n_rows(data):
+    return len(data["rewards"])
+
+
+def concat(parts):
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
 def main(argv=None):
     try:
         args = parse_args(argv)
         for flag, value in (("--size", args.size), ("--non-expert-size", args.non_expert_size)):
             if value is not None and value <= 0:
-                raise UserError(f"{flag} {value} is not a positive number of transitions; pass e.g. {flag} 1000000")
+                raise UsageError(f"{flag} {value} is not a positive number of transitions; pass e.g. {flag} 1000000")
         if args.policy_noise is not None and not args.policy_noise >= 0:
-            raise UserError(f"--policy-noise must be >= 0 (a std), got {args.policy_noise}")
+            raise UsageError(f"--policy-noise must be >= 0 (a std), got {args.policy_noise}")
         if not args.out.endswith(".npz"):
-            raise UserError(f"--out {args.out} is not a .npz path; give a name ending in .npz")
+            raise UsageError(f"--out {args.out} is not a .npz path; give a name ending in .npz")
         if os.path.isdir(args.out) or (os.path.exists(args.out) and not args.force):
-            raise UserError(f"{args.out} exists; pass --force to overwrite it or choose another --out")
+            raise UsageError(f"{args.out} exists; pass --force to overwrite it or choose another --out")
         data, meta = build(args)
         write_dataset(args.out, data, meta)
-    except UserError as e:
+    except UsageError as e:
         print(f"error: {one_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted; nothing was written", file=sys.stderr)
         return 130
-    kind = meta["setting"].split("-")[1] if meta["setting"].startswith("expert-") else "non-expert"
-    c = meta["counts"]
-    print(stats_table([{"task": meta["task"] or meta["env_id"], "setting": meta["setting"], "total": c["total"],
-                        "expert": c["expert"], "non_expert": c["non_expert"],
-                        "average_reward": meta["average_reward"]}], kind.capitalize()))
+    print(stats_table(meta))
     print(f"wrote {args.out} ({os.path.getsize(args.out) / 2**20:.1f} MiB; env {meta['env_id']}, "
           f"D4RL ref scores {meta['ref_min_score']:g}..{meta['ref_max_score']:g})")
     return 0

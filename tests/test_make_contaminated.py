@@ -189,15 +189,12 @@ def test_paper_tables_3_and_4(task, n_total, pct, n_expert, n_non):
     assert d["timeouts"][n_expert - 1] and d["timeouts"][-1] and d["timeouts"].sum() == 2
 
 
-def test_split_counts_is_exact_and_checked():
+def test_split_counts_is_exact():
     assert int(0.29 * 100) == 28  # why a float product is not good enough
     assert mc.split_counts(100, 0.29) == (71, 29)
     assert mc.split_counts(100, "0.29") == (71, 29)
     assert mc.split_counts(7, 0) == (7, 0) and mc.split_counts(7, 1) == (0, 7)
     assert mc.split_counts(3, Fraction(1, 3)) == (2, 1)
-    for bad in (-0.1, 1.5):
-        with pytest.raises(mc.UserError):
-            mc.split_counts(10, bad)
 
 
 def test_mix_concat_expert_then_medium():
@@ -386,6 +383,49 @@ def test_npz_roundtrip_and_user_made_file(tmp_path, outdir, capsys):
             np.testing.assert_array_equal(a[k], z[k])
     assert meta["env_id"] == "Walker2d-v5" and meta["counts"]["expert"] == 20
     assert (meta["ref_min_score"], meta["ref_max_score"]) == (1.629008, 4592.3)
+
+
+def mc_npz_file(path, env_id, n=40, dims=(17, 6), seed=0):
+    """A small file in this format whose metadata records `env_id`."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n + 1, dims[0])).astype(np.float32)
+    term = np.zeros(n, bool)
+    term[-1] = True
+    np.savez_compressed(path, observations=obs[:-1], actions=rng.uniform(-1, 1, (n, dims[1])).astype(np.float32),
+                        rewards=rng.normal(size=n).astype(np.float32), next_observations=obs[1:], terminals=term,
+                        timeouts=np.zeros(n, bool), is_expert=np.ones(n, bool),
+                        metadata=np.array(json.dumps({"format": "contaminated-v1", "env_id": env_id})))
+    return path
+
+
+def test_sources_of_different_envs_are_refused(tmp_path, outdir, capsys):
+    """Walker2d-v5 and HalfCheetah-v5 share their dims (17/6), so only the envs the sources record tell
+    their data apart: a mix of the two is refused (one line, exit 2, no file), whatever the source types."""
+    walker = mc_npz_file(tmp_path / "a.npz", "Walker2d-v5")
+    cheetah = mc_npz_file(tmp_path / "b.npz", "HalfCheetah-v5", seed=1)
+    rc, _, err = mc_cli("--expert", f"npz:{walker}", "--non-expert", f"npz:{cheetah}", "--ratio", 0.5,
+                        "--out", outdir / "x.npz")
+    mc_assert_error(rc, err, outdir, [], "different envs", f"npz:{walker} from Walker2d-v5",
+                    f"npz:{cheetah} from HalfCheetah-v5", "use sources of one env")
+    d4rl_walker = mc_d4rl_file(tmp_path / "walker2d_expert.hdf5", [100, 100], task="walker2d")
+    pol = tmp_path / "w.pt"
+    mc_policy_file(pol, "Walker2d-v5", 17, 6)
+    for argv in (["--expert", f"npz:{walker}", "--non-expert", f"npz:{cheetah}", "--setting", "EM"],
+                 # a D4RL file's env comes from its name; random: is refused before it rolls out (no
+                 # progress line on stderr, which mc_assert_error would count)
+                 ["--expert", f"d4rl:{d4rl_walker}", "--non-expert", "random:HalfCheetah-v5", "--setting", "ER5"],
+                 ["--expert", f"npz:{cheetah}", "--non-expert", f"policy:{pol}", "--ratio", 0.5]):
+        rc, _, err = mc_main(capsys, *argv, "--out", outdir / "x.npz")
+        mc_assert_error(rc, err, outdir, [], "different envs", "Walker2d-v5", "HalfCheetah-v5")
+    rc, _, err = mc_main(capsys, "--expert", f"policy:{pol}", "--non-expert", f"npz:{cheetah}", "--ratio", 0.5,
+                         "--size", 80, "--out", outdir / "x.npz")  # the expert is rolled out first (progress)
+    assert rc == 2 and err.splitlines()[-1].startswith("error: the sources come from different envs")
+    assert "Traceback" not in err and os.listdir(outdir) == []
+    # Sources of one env still mix, whatever their types.
+    rc, _, err = mc_main(capsys, "--expert", f"d4rl:{d4rl_walker}", "--non-expert", f"npz:{walker}", "--ratio", 0.1,
+                         "--out", outdir / "ok.npz")
+    assert rc == 0, err
+    assert mc_load(outdir / "ok.npz")[1]["env_id"] == "Walker2d-v5"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -633,6 +673,8 @@ def test_bad_input_in_process(tmp_path, outdir, capsys):
     small = mc_d4rl_file(tmp_path / "hopper_small_random.hdf5", [100])
     old_pol = tmp_path / "old.pt"
     mc_policy_file(old_pol, "Hopper-v5", 11, 3, fmt="policy-v0")
+    misfit_pol = tmp_path / "misfit.pt"  # names Walker2d-v5 (17/6) but has Hopper's dims
+    mc_policy_file(misfit_pol, "Walker2d-v5", 11, 3)
     bad_npz = tmp_path / "bad.npz"
     np.savez(bad_npz, observations=np.zeros((3, 2), np.float32),
              metadata=np.array(json.dumps({"format": "contaminated-v1", "env_id": "Hopper-v5"})))
@@ -640,14 +682,18 @@ def test_bad_input_in_process(tmp_path, outdir, capsys):
     cases = [
         (["--expert", f"d4rl:{corrupt}", "--ratio", 0], "cannot read"),
         (["--expert", f"d4rl:{no_rewards}", "--ratio", 0], "'rewards'"),
-        (["--expert", f"d4rl:{hop}", "--non-expert", f"d4rl:{walker}", "--setting", "ER3"], "dims"),
+        (["--expert", f"d4rl:{hop}", "--non-expert", f"d4rl:{walker}", "--setting", "ER3"], "different envs"),
+        (["--expert", f"d4rl:{hop}", "--non-expert", f"d4rl:{walker}", "--setting", "ER3", "--task", "hopper"],
+         "dims"),
         (["--expert", f"d4rl:{hop}", "--non-expert", f"d4rl:{wrong_dims}", "--setting", "ER3"], "dims"),
         (["--expert", f"d4rl:{nan}", "--ratio", 0], "non-finite"),
         (["--expert", f"d4rl:{no_task}", "--ratio", 0], "--task"),
         (["--expert", f"d4rl:{hop}", "--non-expert", f"d4rl:{small}", "--setting", "ER5"], "needed"),
         (["--expert", f"d4rl:{hop}", "--non-expert", "random:NoSuchEnv-v0", "--setting", "ER1"], "unknown env"),
+        (["--expert", "random:NoSuchEnv-v0", "--ratio", 0], "unknown env"),
         (["--expert", f"d4rl:{hop}", "--ratio", 0, "--env-id", "Nope-v9"], "unknown env"),
         (["--expert", f"policy:{old_pol}", "--ratio", 0, "--size", 10], "policy-v1"),
+        (["--expert", f"policy:{misfit_pol}", "--ratio", 0, "--size", 10], "use the policy of this env"),
         (["--expert", f"npz:{bad_npz}", "--ratio", 0], "docs/datasets.md"),
         (["--expert", f"foo:{hop}", "--ratio", 0], "source"),
         (["--expert", f"d4rl:{hop}", "--setting", "ER3"], "--non-expert"),
