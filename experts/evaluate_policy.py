@@ -1,11 +1,13 @@
 """Evaluate a policy.pt (README, "The policy.pt format") with and without rollout noise.
 
-    python experts/evaluate_policy.py experts/walker2d_expert.pt --episodes 10 --noise 0 0.1
+    python experts/evaluate_policy.py experts/walker2d_expert.pt --episodes 50 --noise 0 0.1
 
 For each noise level (Gaussian std as a fraction of max_action, clipped to the action box, as
 `make_contaminated.py --policy-noise` rolls out), prints the return mean ± std over the episodes and
 the D4RL-normalised score, so one can check that a rolled-out dataset's returns stay close to the
-deterministic policy's. Episode i starts from env seed `--seed + i`.
+deterministic policy's. Episode i starts from env seed `--seed + i`; the default seeds
+(20,000 + i) are train_expert.py's held-out ones, disjoint from the seeds its picks were chosen on
+(10,000 + the run's seed + i).
 """
 import argparse
 import json
@@ -16,17 +18,27 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from train_expert import REF_SCORES, mlp  # noqa: E402
+from train_expert import HELDOUT_SEED, REF_SCORES, mlp  # noqa: E402
 
 
-def load(path):
-    pol = torch.load(path, weights_only=True)
-    if pol.get("format") != "policy-v1":
-        sys.exit(f"error: {path} is not a policy-v1 file")
+def net_of(pol):
+    """The actor network of a policy-v1 dict."""
     out = pol["act_dim"] * (2 if pol["output"] == "tanh_gaussian" else 1)
     net = mlp(pol["obs_dim"], out, tuple(pol["hidden"]))
     net.load_state_dict(pol["actor"])
-    return pol, net
+    return net
+
+
+def load(path):
+    if not os.path.isfile(path):
+        sys.exit(f"error: no such policy file: {path}")
+    try:
+        pol = torch.load(path, weights_only=True)
+    except Exception as e:  # pickle / zip errors
+        sys.exit(f"error: cannot read {path} as a policy.pt file ({str(e).splitlines()[0] if str(e) else type(e).__name__})")
+    if not isinstance(pol, dict) or pol.get("format") != "policy-v1":
+        sys.exit(f"error: {path} is not a policy-v1 file")
+    return pol, net_of(pol)
 
 
 def episode_returns(pol, net, episodes, noise, seed):
@@ -56,8 +68,12 @@ def main(argv=None):
     p.add_argument("policy", type=str)
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.1])
-    p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--seed", type=int, default=HELDOUT_SEED,
+                   help="env seed of the first episode (default %(default)s: train_expert.py's held-out seeds, "
+                        "disjoint from the ones its picks were chosen on)")
     args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be >= 1")
     torch.set_num_threads(1)
     pol, net = load(args.policy)
     lo, hi = REF_SCORES[pol["env_id"].split("-")[0].lower()]
