@@ -1,30 +1,26 @@
 """BEAR++: BEAR-QL with a gradient penalty (GP) and critic-weighted constraint relaxation (CR).
 
 Gao et al., "Robust Offline Reinforcement Learning with Gradient Penalty and Constraint Relaxation"
-(arXiv 2210.10469). One standalone file in the paper's order:
+(arXiv 2210.10469), on top of BEAR-QL (Kumar et al. 2019) as the paper ran it: rlkit's BEARTrainer
+in rail-berkeley/d4rl_evaluations (comments marked "rlkit" say where; docs/bear.md lists every
+difference). The file reads like the paper: flags, networks, the update (equations in order),
+evaluation, main loop; the infrastructure a reader can skip is below main(), behind a banner.
 
-    1. flags (paper defaults)              4. the update: behaviour VAE, BEAR target and critic
-    2. the dataset (contaminated-v1 .npz)     loss + GP (Eq. 10), actor loss with the MMD constraint
-    3. networks (BEAR-QL's, as in rlkit)      weighted by CR (Eq. 5, 12, 13), Lagrange multiplier
-                                           5. evaluation and diagnostics   6. main loop
-
-Baselines are one flag away (docs/bear.md):
-    BEAR++    python bear_pp.py --dataset data/walker2d-er30.npz --preset paper
+    BEAR++    python bear_pp.py --dataset runs/data/walker2d-ER7.npz --preset paper
     BEAR-QL   ... --gp-lambda 0 --no-cr        +GP only  ... --no-cr     +CR only  ... --gp-lambda 0
 
-BEAR-QL follows the implementation the paper ran, rail-berkeley/d4rl_evaluations (rlkit's
-BEARTrainer); comments marked "rlkit" say where, "d3rlpy" where that cross-check differs, and
-docs/bear.md lists every difference.
-Equation numbers count the paper's numbered equations in order of appearance (the Fisher-BRC one
-is unnumbered): Eq. 5 is BEAR-QL, Eq. 10 the gradient penalty (label euqation:gradient_penalty),
-Eq. 12 the min-max weight W, Eq. 13 BEAR-QL with constraint relaxation.
+Equation numbers count the paper's numbered equations in order of appearance: Eq. 5 is BEAR-QL,
+Eq. 10 the gradient penalty, Eq. 12 the min-max weight W, Eq. 13 BEAR-QL with constraint relaxation.
 """
 import argparse
 import csv
 import json
 import math
 import os
+import shutil
+import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -32,46 +28,31 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# MMD kernel by task (the settings of rail-berkeley/d4rl_evaluations; Gaussian for Adroit, paper
-# appendix) and lambda_GP from paper Table 6, used by `--preset paper`.
-PAPER_PRESETS = {"walker2d": ("laplacian", 1.0), "hopper": ("laplacian", 1.0),
-                 "halfcheetah": ("gaussian", 1.0), "door": ("gaussian", 1.0), "hammer": ("gaussian", 1.0),
-                 "pen": ("gaussian", 1.0), "relocate": ("gaussian", 0.1)}
-DATASET_KEYS = {"observations": np.float32, "actions": np.float32, "rewards": np.float32,
-                "next_observations": np.float32, "terminals": np.bool_, "timeouts": np.bool_,
-                "is_expert": np.bool_}
-CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
-              "losses/critic", "losses/actor", "losses/gp", "losses/vae", "values/q_mean",
-              "bear/mmd", "bear/mmd_weighted", "bear/alpha",
-              "gp/grad_norm_mean", "gp/grad_norm_max", "cr/weight_mean",
-              "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
-              "diag/q_expert_mean", "diag/q_nonexpert_mean",
-              "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert"]
-# nets + optimisers, in the order of the checkpoint
-CKPT_MODULES = ("actor", "critic", "critic_t", "vae", "opt_actor", "opt_critic", "opt_vae", "opt_alpha")
-
-
-class UsageError(Exception):
-    """A problem the user can fix; main() prints it as one line and exits with code 2."""
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    def error(self, message):  # argparse would print the usage block first; keep errors to one line
-        raise UsageError(f"{message}; see --help")
+# `--preset paper` by task: the MMD kernel and width sigma, and lambda_GP (paper Table 6). Kernels
+# and sigma = 20 for MuJoCo: the d4rl_evaluations BEAR README; the paper says "Gaussian kernel" for
+# Adroit and gives no sigma, so Adroit takes the launcher's default, gaussian with sigma = 50
+# (bear_hdf5_d4rl.py). docs/bear.md gives the sources.
+PAPER_PRESETS = {"walker2d": ("laplacian", 20.0, 1.0), "hopper": ("laplacian", 20.0, 1.0),
+                 "halfcheetah": ("gaussian", 20.0, 1.0), "door": ("gaussian", 50.0, 1.0),
+                 "hammer": ("gaussian", 50.0, 1.0), "pen": ("gaussian", 50.0, 1.0),
+                 "relocate": ("gaussian", 50.0, 0.1)}
 
 
 # ----------------------------------------------------------------------------------------------
-# 1. Flags
+# 1. Flags (the paper's and rlkit's defaults; docs/flags.md lists them all)
 # ----------------------------------------------------------------------------------------------
 def parse_args(argv=None):
     p = ArgumentParser(description="BEAR++ (BEAR-QL + gradient penalty + constraint relaxation)",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     g = p.add_argument_group("data and run")
     g.add_argument("--dataset", type=str, default=None, help="contaminated-v1 .npz (make_contaminated.py)")
     g.add_argument("--env-id", type=str, default=None, help="evaluation env; default: the dataset's metadata")
+    g.add_argument("--allow-env-mismatch", action="store_true",
+                   help="evaluate in an --env-id other than the dataset's (scores use that env's D4RL refs)")
     g.add_argument("--run-name", type=str, default=None, help="default: <setting>__bear_pp__<seed>__<time>")
     g.add_argument("--runs-dir", type=str, default="runs")
     g.add_argument("--resume", type=str, default=None, help="RUN_DIR: continue it with its saved flags")
+    g.add_argument("--overwrite", action="store_true", help="start an existing --run-name again from scratch")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--device", type=str, default="auto", choices=["auto", "cpu", "cuda"])
     g.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -89,18 +70,21 @@ def parse_args(argv=None):
     g.add_argument("--lr-alpha", type=float, default=1e-3, help="Adam on log alpha (Lagrange multiplier)")
     g.add_argument("--target-samples", type=int, default=10, help="actor samples at s' in the target")
     g.add_argument("--target-mix", type=float, default=0.75,
-                   help="target mixes mix*min + (1-mix)*max of the two target critics")
+                   help="target weight of min(Q1', Q2'); 1 - mix on max(Q1', Q2')")
     g.add_argument("--mmd-samples", type=int, default=4, help="actor and VAE samples per state for the MMD")
     g.add_argument("--kernel", type=str, default=None, choices=["laplacian", "gaussian"],
                    help="MMD kernel; unset: laplacian, or by task with --preset paper")
-    g.add_argument("--mmd-sigma", type=float, default=20.0, help="MMD kernel width sigma")
+    g.add_argument("--mmd-sigma", type=float, default=None,
+                   help="MMD kernel width sigma; unset: 20, or by task with --preset paper (Adroit 50)")
     g.add_argument("--epsilon", type=float, default=0.05, help="MMD threshold epsilon of Eq. 5 / Eq. 13")
     g.add_argument("--warmup-steps", type=int, default=40_000,
-                   help="first N updates train the actor on the MMD constraint only")
+                   help="actor trained on the MMD constraint alone for the first N updates (rlkit)")
     g.add_argument("--eval-samples", type=int, default=100,
-                   help="evaluation acts with the highest-Q1 of N actor samples; 0: max_action*tanh(mean)")
+                   help="evaluation acts with the highest-Q1 of N actor samples (rlkit); 0: deterministic")
     g.add_argument("--normalize-states", action=argparse.BooleanOptionalAction, default=False,
-                   help="normalise states with the dataset mean and std (rlkit's BEAR does not)")
+                   help="TD3+BC's state normalisation (rlkit's BEAR does not normalise)")
+    g.add_argument("--init", type=str, default="rlkit", choices=["rlkit", "torch"],
+                   help="network initialisation: rlkit's (the paper's BEAR-QL) or PyTorch's default")
     g = p.add_argument_group("BEAR++ (Gao et al. 2022)")
     g.add_argument("--gp-lambda", type=float, default=None,
                    help="lambda_GP of Eq. 10; 0 = no GP; unset: 1, or Table 6 with --preset paper")
@@ -112,9 +96,13 @@ def parse_args(argv=None):
     g.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=False,
                    help="faster closed-form grad_a Q of the ReLU critic instead of double backward")
     g.add_argument("--cr", action=argparse.BooleanOptionalAction, default=True,
-                   help="critic-weighted constraint relaxation of the MMD constraint (Eq. 13)")
+                   help="critic-weighted constraint relaxation of the MMD term (Eq. 13)")
+    g.add_argument("--cr-action", type=str, default="behaviour", choices=["behaviour", "dataset"],
+                   help="W at beta(s), the mean over the MMD's VAE samples (Eq. 13), or at the dataset action (Eq. 12)")
+    g.add_argument("--cr-warmup", type=str, default="weighted", choices=["weighted", "off"],
+                   help="during the warm-up: W weights the MMD, or W = 1 until the Q term starts")
     g.add_argument("--preset", type=str, default="none", choices=["none", "paper"],
-                   help="paper: kernel by task (d4rl_evaluations) and lambda_GP (Table 6); explicit flags win")
+                   help="paper: kernel, sigma and lambda_GP by task (docs/bear.md); explicit flags win")
     g = p.add_argument_group("evaluation and logging")
     g.add_argument("--eval-every", type=int, default=5000)
     g.add_argument("--eval-episodes", type=int, default=10)
@@ -125,143 +113,26 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def check_flags(args):
-    positive = ["total_updates", "batch_size", "target_samples", "mmd_samples", "gp_every", "gp_repeats",
-                "eval_every", "eval_episodes", "threads"]
-    for name in positive:
-        if getattr(args, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    non_negative = ["gp_lambda", "gp_k", "lr_actor", "lr_critic", "lr_vae", "lr_alpha", "epsilon",
-                    "warmup_steps", "eval_samples", "save_every", "diag_size"]
-    for name in non_negative:
-        value = getattr(args, name)
-        if value is not None and not (value >= 0 and math.isfinite(value)):
-            raise UsageError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value}")
-    if not (args.mmd_sigma > 0 and math.isfinite(args.mmd_sigma)):
-        raise UsageError(f"--mmd-sigma must be a finite number > 0, got {args.mmd_sigma}")
-    if not 0 <= args.target_mix <= 1:
-        raise UsageError(f"--target-mix must be in [0, 1], got {args.target_mix}")
-    if not 0 < args.tau <= 1:
-        raise UsageError(f"--tau must be in (0, 1], got {args.tau}")
-    if not 0 <= args.discount < 1:
-        raise UsageError(f"--discount must be in [0, 1), got {args.discount}")
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise UsageError("--device cuda was asked for but CUDA is not available; use --device cpu")
-
-
-def task_of(env_id):
-    """'Walker2d-v5' -> 'walker2d', 'AdroitHandDoor-v1' -> 'door'."""
-    name = env_id.split("-")[0].lower()
-    return name[len("adroithand"):] if name.startswith("adroithand") else name
-
-
 def resolve_preset(args, env_id):
-    """--preset paper fills the kernel and lambda_GP by task unless given explicitly."""
-    kernel, gp_lambda = "laplacian", 1.0
+    """--preset paper fills the kernel, sigma and lambda_GP by task unless given explicitly."""
+    kernel, sigma, gp_lambda = "laplacian", 20.0, 1.0
     if args.preset == "paper":
         if task_of(env_id) not in PAPER_PRESETS:
             raise UsageError(f"--preset paper has no values for task '{task_of(env_id)}' ({env_id}); "
-                             f"known: {', '.join(PAPER_PRESETS)}; set --kernel and --gp-lambda instead")
-        kernel, gp_lambda = PAPER_PRESETS[task_of(env_id)]
+                             f"known: {', '.join(PAPER_PRESETS)}; set --kernel, --mmd-sigma and --gp-lambda instead")
+        kernel, sigma, gp_lambda = PAPER_PRESETS[task_of(env_id)]
     args.kernel = kernel if args.kernel is None else args.kernel
+    args.mmd_sigma = sigma if args.mmd_sigma is None else args.mmd_sigma
     args.gp_lambda = gp_lambda if args.gp_lambda is None else args.gp_lambda
 
 
-# ----------------------------------------------------------------------------------------------
-# 2. The dataset (format "contaminated-v1", see README) and the evaluation env
-# ----------------------------------------------------------------------------------------------
-def load_dataset(path):
-    """Read and check a contaminated-v1 .npz; returns (arrays dict, metadata dict)."""
-    if not path or not os.path.isfile(path):
-        raise UsageError(f"dataset file '{path}' not found; build one with make_contaminated.py (README)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as e:  # zip, pickle or format errors all mean: not a readable .npz
-        raise UsageError(f"cannot read '{path}' as an .npz file ({type(e).__name__}: {e}); "
-                         f"rebuild it with make_contaminated.py")
-    missing = [k for k in list(DATASET_KEYS) + ["metadata"] if k not in data]
-    if missing:
-        raise UsageError(f"'{path}' lacks the keys {missing}; see the dataset format in the README")
-    n = len(data["observations"]) if data["observations"].ndim else 0
-    for key, dtype in DATASET_KEYS.items():
-        arr = data[key]
-        if arr.dtype != dtype:
-            raise UsageError(f"'{key}' in '{path}' has dtype {arr.dtype}, expected {np.dtype(dtype)}; "
-                             f"convert it with .astype(np.{np.dtype(dtype).name})")
-        ndim = 2 if key in ("observations", "actions", "next_observations") else 1
-        if arr.ndim != ndim or len(arr) != n:
-            raise UsageError(f"'{key}' in '{path}' has shape {arr.shape}, expected "
-                             f"({n}{', dim' if ndim == 2 else ''}); all arrays need the same first dimension")
-        if dtype == np.float32 and not np.isfinite(arr).all():
-            raise UsageError(f"'{key}' in '{path}' holds NaN or inf values; clean or rebuild the dataset")
-    if n == 0:
-        raise UsageError(f"'{path}' holds no transitions")
-    if data["next_observations"].shape != data["observations"].shape:
-        raise UsageError(f"next_observations {data['next_observations'].shape} and observations "
-                         f"{data['observations'].shape} in '{path}' differ in shape")
-    try:
-        meta = json.loads(str(data.pop("metadata")[()]))
-    except (ValueError, TypeError) as e:
-        raise UsageError(f"'metadata' in '{path}' is not a JSON string ({e}); see the README format")
-    if not isinstance(meta, dict) or meta.get("format") != "contaminated-v1":
-        raise UsageError(f"'{path}' has metadata {str(meta)[:60]!r}, expected format 'contaminated-v1'")
-    for key in ("env_id", "ref_min_score", "ref_max_score"):
-        if key not in meta:
-            raise UsageError(f"metadata of '{path}' lacks '{key}'; see the README format")
-    return data, meta
-
-
-def make_env(env_id):
-    import gymnasium as gym
-    if env_id.startswith("AdroitHand"):
-        try:
-            import gymnasium_robotics  # noqa: F401  (registers the Adroit envs)
-        except ImportError:
-            raise UsageError(f"{env_id} needs gymnasium-robotics: pip install 'gymnasium-robotics<=1.4.2'")
-    try:
-        return gym.make(env_id)
-    except Exception as e:
-        raise UsageError(f"cannot make env '{env_id}' ({type(e).__name__}: {e}); pass a gymnasium id "
-                         f"such as Walker2d-v5 with --env-id")
-
-
-def check_env(env, data):
-    obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
-    if env.observation_space.shape != (obs_dim,):
-        raise UsageError(f"dataset observations have dim {obs_dim} but {env.spec.id} has "
-                         f"{env.observation_space.shape}; pass the matching --env-id")
-    if env.action_space.shape != (act_dim,):
-        raise UsageError(f"dataset actions have dim {act_dim} but {env.spec.id} has "
-                         f"{env.action_space.shape}; pass the matching --env-id")
-    high = env.action_space.high
-    if not (np.allclose(env.action_space.low, -high) and np.allclose(high, high[0])):
-        raise UsageError(f"{env.spec.id}'s action box is not [-h, h] with one h for every dimension, "
-                         f"which this script assumes (max_action * tanh); rescale the env's actions")
-    if np.abs(data["actions"]).max() > high.max() + 1e-4:
-        raise UsageError(f"dataset actions reach {np.abs(data['actions']).max():.3f}, outside the action "
-                         f"bound {high.max()} of {env.spec.id}; clip them with np.clip")
-    return float(high.max())
-
-
-def split_data(data, diag_size, seed):
-    """Hold out `diag_size` expert and non-expert transitions for the diag/ metrics (they are not
-    trained on)."""
-    rng = np.random.default_rng(seed)
-    held = {}
-    keep = np.ones(len(data["rewards"]), dtype=bool)
-    for name, mask in (("expert", data["is_expert"]), ("nonexpert", ~data["is_expert"])):
-        idx = np.flatnonzero(mask)
-        # Hold out at most a tenth of a class, so tiny datasets keep most of their data.
-        idx = rng.choice(idx, size=min(diag_size, len(idx) // 10), replace=False) if len(idx) else idx
-        held[name] = {k: data[k][idx] for k in ("observations", "actions")}
-        keep[idx] = False
-    return {k: v[keep] for k, v in data.items()}, held
+def algo_name(args):
+    return {(True, True): "BEAR++", (True, False): "BEAR-QL+GP", (False, True): "BEAR-QL+CR",
+            (False, False): "BEAR-QL"}[(args.gp_lambda > 0, args.cr)]
 
 
 # ----------------------------------------------------------------------------------------------
-# 3. Networks (rlkit's BEAR: tanh-Gaussian 256-256 actor, two 256-256 critics, a 750-750 VAE)
-#    PyTorch's default initialisation throughout (rlkit uses fan-in init and +-1e-3 last layers).
+# 2. Networks (rlkit's BEAR: tanh-Gaussian 256-256 actor, two 256-256 critics, a 750-750 VAE)
 # ----------------------------------------------------------------------------------------------
 def mlp(inp, out, hidden=(256, 256)):
     layers, d = [], inp
@@ -269,6 +140,21 @@ def mlp(inp, out, hidden=(256, 256)):
         layers += [nn.Linear(d, h), nn.ReLU()]
         d = h
     return nn.Sequential(*layers, nn.Linear(d, out))
+
+
+def rlkit_init(net, last_bound):
+    """rlkit's initialisation (rlkit/torch/networks.py and policies.py; ../shared/REFERENCE.md):
+    hidden weights uniform in +-1/sqrt(fan), where rlkit's fanin_init takes fan = weight.size(0),
+    the layer's output width; hidden biases 0.1; the last layer's weight and bias uniform in
+    +-last_bound (3e-3 critics and VAE, 1e-3 the actor's mean and log-std head)."""
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for layer in linears[:-1]:
+            bound = 1.0 / math.sqrt(layer.weight.shape[0])
+            layer.weight.uniform_(-bound, bound)
+            layer.bias.fill_(0.1)
+        linears[-1].weight.uniform_(-last_bound, last_bound)
+        linears[-1].bias.uniform_(-last_bound, last_bound)
 
 
 def cat_sa(s, x):
@@ -303,10 +189,10 @@ class Critic(nn.Module):
         super().__init__()
         self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
 
-    def forward(self, s, a, a2=None):
-        """(Q1(s, a), Q2(s, a2 or a)), each of shape a.shape[:-1]: (B,) or (B, n) for n samples."""
-        return (self.q1(cat_sa(s, a)).squeeze(-1),
-                self.q2(cat_sa(s, a if a2 is None else a2)).squeeze(-1))
+    def forward(self, s, a):
+        """(Q1(s, a), Q2(s, a)), each of shape a.shape[:-1]: (B,) or (B, n) for n samples."""
+        sa = cat_sa(s, a)
+        return self.q1(sa).squeeze(-1), self.q2(sa).squeeze(-1)
 
 
 class VAE(nn.Module):
@@ -335,8 +221,22 @@ class VAE(nn.Module):
         return self.decode(s, torch.randn((s.shape[0], n, self.latent_dim), device=s.device).clamp(-0.5, 0.5))
 
 
+def make_nets(obs_dim, act_dim, max_action, init, device):
+    """The networks, the target critics (a copy) and log alpha = 0 (alpha = 1, rlkit)."""
+    actor, critic = Actor(obs_dim, act_dim, max_action), Critic(obs_dim, act_dim)
+    critic_t, vae = Critic(obs_dim, act_dim), VAE(obs_dim, act_dim, max_action)
+    if init == "rlkit":
+        for net, bound in ((actor.net, 1e-3), (critic.q1, 3e-3), (critic.q2, 3e-3), (vae.encoder, 3e-3),
+                           (vae.decoder, 3e-3)):
+            rlkit_init(net, bound)
+    critic_t.load_state_dict(critic.state_dict())
+    nets = {"actor": actor.to(device), "critic": critic.to(device), "critic_t": critic_t.to(device),
+            "vae": vae.to(device)}
+    return nets, nn.Parameter(torch.zeros((), device=device))
+
+
 # ----------------------------------------------------------------------------------------------
-# 4. The update, equations in the paper's order
+# 3. The update, equations in the paper's order
 # ----------------------------------------------------------------------------------------------
 def vae_loss(recon, a, mean, std):
     """Behaviour cloning of beta: MSE(recon, a) + 0.5 KL(N(mean, std^2) || N(0, I)), each a mean over
@@ -345,34 +245,43 @@ def vae_loss(recon, a, mean, std):
     return F.mse_loss(recon, a) + 0.5 * kl
 
 
-def bear_target(critic_target, actor, r, s2, not_done, discount, n_samples, mix):
+def bear_target(critic_t, actor, r, s2, not_done, discount, n_samples, mix):
     """BEAR-QL target (BCQ's soft clipped double Q): with a'_j ~ pi(.|s'), j = 1..n,
     y = r + gamma (1 - d) max_j [mix min(Q1', Q2')(s', a'_j) + (1 - mix) max(Q1', Q2')(s', a'_j)]."""
-    q1, q2 = critic_target(s2, actor.sample(s2, n_samples)[0])
+    q1, q2 = critic_t(s2, actor.sample(s2, n_samples)[0])
     return r + not_done * discount * (mix * torch.min(q1, q2) + (1 - mix) * torch.max(q1, q2)).max(1).values
+
+
+# ---- shared: the gradient penalty (Eq. 10), the CR weight (Eq. 12), soft target updates -------
+def gp_pairs(kind, s, a, actor, repeats, max_action):
+    """The (s, a) pairs of the GP. Paper: the batch states repeated 16x, each with an action drawn
+    uniformly in the action box. 'policy' (the deterministic pi(s)) and 'dataset' are fixed given s,
+    so repeating would only duplicate pairs and leave the mean unchanged: they use the batch once."""
+    if kind == "random":
+        s = s.repeat(repeats, 1)
+        return s, (torch.rand(s.shape[0], a.shape[1], device=s.device) * 2 - 1) * max_action
+    if kind == "policy":
+        with torch.no_grad():
+            return s, actor(s)
+    return s, a
 
 
 def action_gradients(critic, s, a, closed_form=False):
     """(grad_a Q1(s, a), grad_a Q2(s, a)), differentiable w.r.t. the critic's weights.
-
-    Default: autograd with create_graph=True (double backward). Both critics' gradients come from
-    one backward pass, each critic getting its own leaf copy of the actions.
-    closed_form=True (--gp-closed-form): relu_mlp_input_grad, equal up to float rounding, faster.
-    """
+    Default: double backward (create_graph=True), each critic on its own leaf copy of the actions.
+    closed_form=True (--gp-closed-form): relu_mlp_input_grad, equal up to float rounding, faster."""
     if closed_form:
         return tuple(relu_mlp_input_grad(q, torch.cat([s, a], -1))[:, s.shape[1]:] for q in (critic.q1, critic.q2))
-    a1 = a.detach().clone().requires_grad_(True)
-    a2 = a.detach().clone().requires_grad_(True)
-    q1, q2 = critic(s, a1, a2)
-    return torch.autograd.grad(q1.sum() + q2.sum(), (a1, a2), create_graph=True)
+    a1, a2 = a.detach().clone().requires_grad_(True), a.detach().clone().requires_grad_(True)
+    q_sum = critic.q1(torch.cat([s, a1], -1)).sum() + critic.q2(torch.cat([s, a2], -1)).sum()
+    return torch.autograd.grad(q_sum, (a1, a2), create_graph=True)
 
 
 def relu_mlp_input_grad(net, x):
     """Input gradient of a scalar ReLU MLP in closed form: W_0^T D_1 W_1^T D_2 ... W_L^T, with D_i
     the diagonal 0/1 ReLU masks at x. The masks are piecewise constant (zero derivative), so the
-    result is differentiable w.r.t. the weights exactly as double backward makes it. It is cheaper:
-    no second pass through the forward graph, and the first product is taken with the constant
-    mask, (m_L * w_L) @ W_{L-1} = m_L @ (w_L^T * W_{L-1}), which needs no gradient w.r.t. m_L."""
+    result is differentiable w.r.t. the weights exactly as double backward makes it, without a
+    second pass through the forward graph (docs/performance.md)."""
     linears = [m for m in net if isinstance(m, nn.Linear)]
     masks = []
     with torch.no_grad():
@@ -380,7 +289,7 @@ def relu_mlp_input_grad(net, x):
             x = layer(x)
             masks.append(x > 0)
             x = x.relu()
-    v = masks[-1].to(x.dtype) @ (linears[-1].weight.T * linears[-2].weight)
+    v = masks[-1].to(x.dtype) @ (linears[-1].weight.T * linears[-2].weight)  # (m_L w_L^T) W_{L-1}
     for layer, mask in zip(reversed(linears[:-2]), reversed(masks[:-1])):
         v = (v * mask) @ layer.weight
     return v
@@ -393,17 +302,21 @@ def gradient_penalty(critic, s, a, k, closed_form=False):
     return F.relu(norms - k).pow(2).sum(0).mean(), norms.detach()
 
 
-def gp_actions(kind, s, a, actor, repeats, max_action):
-    """The (s, a) pairs of the GP. Paper: states repeated 16x with uniform actions in the box.
-    'policy' (the deterministic max_action * tanh(mean)) and 'dataset' are deterministic given s,
-    so repeating would only duplicate pairs and leave the mean unchanged: they use the batch once."""
-    if kind == "random":
-        s = s.repeat(repeats, 1)
-        return s, (torch.rand(s.shape[0], a.shape[1], device=s.device) * 2 - 1) * max_action
-    if kind == "policy":
-        with torch.no_grad():
-            return s, actor(s)
-    return s, a
+def cr_weights(q):
+    """Eq. 12: W = (Q - Q_min) / (Q_max - Q_min) over the minibatch, with no gradient.
+    Where all Q are equal (max == min) W = 1: no evidence to relax, the unweighted constraint."""
+    q = q.detach()
+    q_min, q_max = q.min(), q.max()
+    span = q_max - q_min
+    return torch.where(span > 0, (q - q_min) / span.clamp_min(torch.finfo(q.dtype).tiny), torch.ones_like(q))
+
+
+def soft_update(target, net, tau):
+    """theta' <- tau theta + (1 - tau) theta'."""
+    with torch.no_grad():
+        for p_t, p in zip(target.parameters(), net.parameters()):
+            p_t.lerp_(p, tau)
+# ---- end shared -------------------------------------------------------------------------------
 
 
 def mmd(x, y, kernel, sigma):
@@ -423,15 +336,6 @@ def behaviour_q(critic, s, beta_actions):
     return (q1 + q2).mean(-1) / 2
 
 
-def cr_weights(q):
-    """Eq. 12: W = (Q - Q_min) / (Q_max - Q_min) over the minibatch, with no gradient.
-    Where all Q are equal (max == min) W = 1: no evidence to relax, so plain BEAR-QL's constraint."""
-    q = q.detach()
-    q_min, q_max = q.min(), q.max()
-    span = q_max - q_min
-    return torch.where(span > 0, (q - q_min) / span.clamp_min(torch.finfo(q.dtype).tiny), torch.ones_like(q))
-
-
 def lagrange_step(log_alpha, opt_alpha, constraint, epsilon):
     """Dual ascent on alpha (E[W MMD] - epsilon): Adam descends -alpha (constraint - epsilon), so
     alpha rises while the constraint exceeds epsilon and falls below it; log alpha is clamped to
@@ -443,92 +347,74 @@ def lagrange_step(log_alpha, opt_alpha, constraint, epsilon):
         log_alpha.clamp_(-5.0, 10.0)
 
 
-def update(it, batch, nets, log_alpha, opts, args, max_action, stats):
-    """One BEAR++ training step (it counts from 1). Statistics accumulate in `stats` on the device,
-    so the step needs no host synchronisation.
-
-    Order (rlkit): the VAE steps first, then the critic, actor and Lagrange losses are all built on
-    the same pre-update critic and actor and all backward passes run before any of their optimiser
-    steps. rlkit's own code steps the critics before the actor's backward, which current PyTorch
-    rejects ("modified by an inplace operation"); d3rlpy instead updates the actor after the critic.
-    """
-    actor, critic, critic_t, vae = nets
-    opt_actor, opt_critic, opt_vae, opt_alpha = opts
+def update(it, batch, nets, opts, log_alpha, args, max_action):
+    """One BEAR++ training step (it counts from 1); returns this step's metrics as tensors (no host
+    synchronisation). Order (rlkit): the VAE steps first; the critic, actor and Lagrange losses are
+    then built on the same pre-update critic and actor, and all backward passes run before any of
+    their optimiser steps (rlkit's own code steps the critics before the actor's backward, which
+    current PyTorch rejects; d3rlpy updates the actor after the critic)."""
+    actor, critic, critic_t, vae = nets["actor"], nets["critic"], nets["critic_t"], nets["vae"]
     s, a, r, s2, not_done = batch
-    # Behaviour model beta: the VAE (rlkit trains it first, on the same batch)
+    # Behaviour model beta: the VAE, trained first on the same batch (rlkit)
     recon, mean, std = vae(s, a)
     loss_vae = vae_loss(recon, a, mean, std)
-    opt_vae.zero_grad(set_to_none=True)
+    opts["vae"].zero_grad(set_to_none=True)
     loss_vae.backward()
-    opt_vae.step()
-    accumulate(stats, "losses/vae", loss_vae)
-    # BEAR-QL critic target and loss; next actions come from the current actor (no target actor)
+    opts["vae"].step()
+    # BEAR-QL critic loss sum_i E[(Q_i(s, a) - y)^2]; next actions from the current actor (no target actor)
     with torch.no_grad():
         y = bear_target(critic_t, actor, r, s2, not_done, args.discount, args.target_samples, args.target_mix)
     q1, q2 = critic(s, a)
-    critic_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)  # = rlkit's two losses and two Adams
-    accumulate(stats, "losses/critic", critic_loss)
-    accumulate(stats, "values/q_mean", (q1 + q2).mean() / 2)
-    # + GP (Eq. 10), every gp_every critic updates
+    td_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)  # = rlkit's two losses and two Adams
+    log = {"losses/vae": loss_vae, "losses/critic": td_loss, "values/q_mean": (q1 + q2).mean() / 2}
+    # + lambda_GP * GP (Eq. 10), every gp_every critic updates
+    critic_loss = td_loss
     if args.gp_lambda > 0 and it % args.gp_every == 0:
-        s_gp, a_gp = gp_actions(args.gp_actions, s, a, actor, args.gp_repeats, max_action)
+        s_gp, a_gp = gp_pairs(args.gp_actions, s, a, actor, args.gp_repeats, max_action)
         gp, norms = gradient_penalty(critic, s_gp, a_gp, args.gp_k, args.gp_closed_form)
-        critic_loss = critic_loss + args.gp_lambda * gp
-        accumulate(stats, "losses/gp", gp)
-        accumulate(stats, "gp/grad_norm_mean", norms.mean())
-        accumulate(stats, "gp/grad_norm_max", norms.max(), reduce=torch.maximum)
-    # Actor: MMD(beta(s), pi(.|s)) on pre-tanh actions of mmd_samples samples each (Eq. 5),
-    # weighted per state by W(s, beta(s)) (Eq. 12, 13) from the same behaviour samples.
+        critic_loss = td_loss + args.gp_lambda * gp
+        log.update({"losses/gp": gp, "gp/grad_norm_mean": norms.mean(), "gp/grad_norm_max": norms.max()})
+    # Actor (Eq. 5, 13): alpha (E[W MMD(pi(.|s), beta(.|s))] - epsilon) on pre-tanh samples, minus
+    # E[min_i Q_i(s, a_pi)] once the warm-up is over (rlkit, d3rlpy: the constraint alone before)
+    warmup = it <= args.warmup_steps
     with torch.no_grad():
         beta_actions, beta_u = vae.sample(s, args.mmd_samples)
-        w = cr_weights(behaviour_q(critic, s, beta_actions)) if args.cr else torch.ones_like(r)
+        if not args.cr or (warmup and args.cr_warmup == "off"):
+            w = torch.ones_like(r)
+        elif args.cr_action == "behaviour":  # W(s, beta(s)) of Eq. 13, from the MMD's VAE samples
+            w = cr_weights(behaviour_q(critic, s, beta_actions))
+        else:  # W(s, a) of Eq. 12 at the dataset action, as the authors' TD3BC++ code
+            w = cr_weights((q1 + q2) / 2)
     pi_actions, pi_u = actor.sample(s, args.mmd_samples)
     divergence = mmd(pi_u, beta_u, args.kernel, args.mmd_sigma)
     weighted = w * divergence
     constraint = weighted.mean()  # E[W MMD], held to epsilon
     alpha = log_alpha.exp().detach()
     actor_loss = (alpha * (weighted - args.epsilon)).mean()
-    if it > args.warmup_steps:  # warm-up: the constraint alone (rlkit, d3rlpy)
+    if not warmup:
         actor_loss = actor_loss - torch.min(*critic(s, pi_actions[:, 0])).mean()
-    opt_critic.zero_grad(set_to_none=True)
-    opt_actor.zero_grad(set_to_none=True)
+    opts["critic"].zero_grad(set_to_none=True)
+    opts["actor"].zero_grad(set_to_none=True)
     critic_loss.backward()
     actor_loss.backward(inputs=list(actor.parameters()))  # the actor's Q term does not train the critic
-    opt_critic.step()
-    opt_actor.step()
+    opts["critic"].step()
+    opts["actor"].step()
     # Lagrange multiplier, every step as in rlkit (d3rlpy leaves alpha fixed during warm-up)
-    lagrange_step(log_alpha, opt_alpha, constraint, args.epsilon)
-    with torch.no_grad():
-        torch._foreach_lerp_(list(critic_t.parameters()), list(critic.parameters()), args.tau)
-    accumulate(stats, "losses/actor", actor_loss)
-    accumulate(stats, "bear/mmd", divergence.mean())
-    accumulate(stats, "bear/mmd_weighted", constraint)
-    accumulate(stats, "bear/alpha", alpha)
-    accumulate(stats, "cr/weight_mean", w.mean())
-
-
-def accumulate(stats, key, value, reduce=torch.add):
-    value = value.detach()
-    stats[key] = value.clone() if key not in stats else reduce(stats[key], value)
-    stats["n/" + key] = stats.get("n/" + key, 0) + 1
-
-
-def read_stats(stats):
-    """Means (maximum for *_max) since the last call; one host sync per evaluation."""
-    out = {k: float(v) / (1 if k.endswith("_max") else stats["n/" + k])
-           for k, v in stats.items() if not k.startswith("n/")}
-    stats.clear()
-    return out
+    lagrange_step(log_alpha, opts["alpha"], constraint, args.epsilon)
+    soft_update(critic_t, critic, args.tau)
+    log.update({"losses/actor": actor_loss, "bear/mmd": divergence.mean(), "bear/mmd_weighted": constraint,
+                "bear/alpha": alpha, "cr/weight_mean": w.mean()})
+    return {k: v.detach() for k, v in log.items()}
 
 
 # ----------------------------------------------------------------------------------------------
-# 5. Evaluation and the paper's diagnostics (Fig. 3, 4, 6)
+# 4. Evaluation and the paper's diagnostics (Fig. 3, 4, 6)
 # ----------------------------------------------------------------------------------------------
 def evaluate(actor, critic, env, episodes, seed, obs_mean, obs_std, device, n_samples):
-    """Episode i of every evaluation starts from env seed `seed + i`. As in rlkit, each step acts with
-    the highest-Q1 of n_samples actor samples (n_samples = 0: the deterministic max_action *
-    tanh(mean) of policy.pt). The samples draw from their own generator, seeded per episode, so
-    evaluating never changes the training's random stream."""
+    """Returns of episodes; episode i of every evaluation starts from env seed seed + i. As in rlkit,
+    each step acts with the highest-Q1 of n_samples actor samples (n_samples = 0: the deterministic
+    max_action * tanh(mean) of policy.pt). The samples draw from their own generator, seeded per
+    episode, so evaluating never changes the training's random stream."""
     returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
@@ -546,7 +432,7 @@ def evaluate(actor, critic, env, episodes, seed, obs_mean, obs_std, device, n_sa
             ret += float(reward)
             done = terminated or truncated
         returns.append(ret)
-    return float(np.mean(returns)), float(np.std(returns))
+    return returns
 
 
 def diagnostics(actor, critic, held):
@@ -572,8 +458,330 @@ def diagnostics(actor, critic, held):
 
 
 # ----------------------------------------------------------------------------------------------
-# 6. Files (config, progress, checkpoints, policy.pt) and the main loop
+# 5. Main loop
 # ----------------------------------------------------------------------------------------------
+def split_data(data, diag_size, seed):
+    """Hold out `diag_size` expert and non-expert transitions for the diag/ metrics (they are not
+    trained on)."""
+    rng = np.random.default_rng(seed)
+    held = {}
+    keep = np.ones(len(data["rewards"]), dtype=bool)
+    for name, mask in (("expert", data["is_expert"]), ("nonexpert", ~data["is_expert"])):
+        idx = np.flatnonzero(mask)
+        # Hold out at most a tenth of a class, so tiny datasets keep most of their data.
+        idx = rng.choice(idx, size=min(diag_size, len(idx) // 10), replace=False) if len(idx) else idx
+        held[name] = {k: data[k][idx] for k in ("observations", "actions")}
+        keep[idx] = False
+    return {k: v[keep] for k, v in data.items()}, held
+
+
+def main(argv=None):
+    run = open_run(parse_args(argv), "bear_pp")  # flags, dataset, env and run folder (infrastructure)
+    args, device, max_action = run.args, run.device, run.max_action
+    torch.manual_seed(args.seed)
+    train, held = split_data(run.data, args.diag_size, args.seed)
+    # Optional state normalisation (TD3+BC's: training data mean and std + 1e-3); off by default
+    obs = torch.as_tensor(train["observations"], device=device)
+    obs_mean = obs.mean(0) if args.normalize_states else torch.zeros(obs.shape[1], device=device)
+    obs_std = (obs.std(0, correction=0) + 1e-3  # population std, as numpy's in the TD3+BC reference
+               if args.normalize_states else torch.ones(obs.shape[1], device=device))
+    norm = lambda x: (torch.as_tensor(x, device=device) - obs_mean) / obs_std  # noqa: E731
+    # The whole dataset lives on the device; indices are drawn there too.
+    S, S2 = norm(train["observations"]), norm(train["next_observations"])
+    A = torch.as_tensor(train["actions"], device=device)
+    R = torch.as_tensor(train["rewards"], device=device)
+    ND = 1.0 - torch.as_tensor(train["terminals"], device=device).float()  # timeouts do bootstrap
+    held = {k: {"observations": norm(v["observations"]), "actions": torch.as_tensor(v["actions"], device=device)}
+            for k, v in held.items()}
+    n, obs_dim, act_dim = len(R), S.shape[1], A.shape[1]
+
+    nets, log_alpha = make_nets(obs_dim, act_dim, max_action, args.init, device)
+    actor, critic = nets["actor"], nets["critic"]
+    opts = {"actor": torch.optim.Adam(actor.parameters(), lr=args.lr_actor),
+            "critic": torch.optim.Adam(critic.parameters(), lr=args.lr_critic),
+            "vae": torch.optim.Adam(nets["vae"].parameters(), lr=args.lr_vae),
+            "alpha": torch.optim.Adam([log_alpha], lr=args.lr_alpha)}
+    state = load_checkpoint(run, nets, opts, {"log_alpha": log_alpha})  # step 0 and empty logs for a new run
+
+    log = Logger(run, state["step"])
+    with StopOnSignal() as stop:
+        for it in range(state["step"] + 1, args.total_updates + 1):
+            idx = torch.randint(0, n, (args.batch_size,), device=device)
+            metrics = update(it, (S[idx], A[idx], R[idx], S2[idx], ND[idx]), nets, opts, log_alpha, args, max_action)
+            accumulate(state["stats"], metrics)
+            if it % args.eval_every == 0 or it == args.total_updates:
+                returns = evaluate(actor, critic, run.env, args.eval_episodes, args.seed + 100, obs_mean, obs_std,
+                                   device, args.eval_samples)
+                diag, qs = diagnostics(actor, critic, held)
+                row = log.evaluation(state, it, returns, diag, qs)  # progress.csv; columns: docs/outputs.md
+                phase = f"warm-up {it}/{args.warmup_steps}" if it <= args.warmup_steps else "RL"
+                print(f"update {it:>8}  {phase}  return {row['eval/return']:9.1f}  normalized "
+                      f"{row['eval/normalized_score']:6.1f}  critic {row['losses/critic']:8.3f}  mmd {row['bear/mmd']:.4f}"
+                      f"  alpha {row['bear/alpha']:.3g}  |grad_a Q1(pi)| {diag['diag/grad_norm_policy_nonexpert']:7.3f}"
+                      f"  gp {row.get('losses/gp', 0.0):.4f}  SPS {log.sps:.0f}", flush=True)
+            if stop.requested or (args.save_every and (it % args.save_every == 0 or it == args.total_updates)):
+                save_checkpoint(run, it, nets, opts, state, {"log_alpha": log_alpha})  # at the end too: extendable
+            if stop.requested:
+                return stop.exit(run, it)
+    save_policy(run, actor, obs_mean, obs_std, state)
+    log.close()
+    return 0
+
+
+# ==============================================================================================
+# Infrastructure a reader can skip: errors, flag checks, the dataset, the run folder, checkpoints,
+# logging and signals. The blocks between "shared:" markers are identical in td3bc_pp.py and
+# bear_pp.py (tests/test_shared_blocks.py checks it); the rest is this script's own.
+# ==============================================================================================
+def check_flags(args):
+    positive = ["total_updates", "batch_size", "target_samples", "mmd_samples", "gp_every", "gp_repeats",
+                "eval_every", "eval_episodes", "threads"]
+    non_negative = ["gp_lambda", "gp_k", "lr_actor", "lr_critic", "lr_vae", "lr_alpha", "epsilon",
+                    "warmup_steps", "eval_samples", "save_every", "diag_size"]
+    check_numbers(args, positive, non_negative)
+    if args.mmd_sigma is not None and not (args.mmd_sigma > 0 and math.isfinite(args.mmd_sigma)):
+        raise UsageError(f"--mmd-sigma must be a finite number > 0, got {args.mmd_sigma}")
+    if not 0 <= args.target_mix <= 1:
+        raise UsageError(f"--target-mix must be in [0, 1], got {args.target_mix}")
+
+
+CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
+              "losses/critic", "losses/actor", "losses/gp", "losses/vae", "values/q_mean",
+              "bear/mmd", "bear/mmd_weighted", "bear/alpha",
+              "gp/grad_norm_mean", "gp/grad_norm_max", "cr/weight_mean",
+              "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
+              "diag/q_expert_mean", "diag/q_nonexpert_mean",
+              "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert", "eval/episode_returns"]
+# policy.pt: the actor's last layer gives 2 * act_dim values, the first half the mean of u;
+# the deterministic action is max_action * tanh(mean)
+POLICY_OUTPUT, POLICY_HEADS = "tanh_gaussian", 2
+LEGACY_DEFAULTS = {"init": "torch"}  # runs made before --init existed used PyTorch's default init
+
+
+# ---- shared: errors and checks ----------------------------------------------------------------
+class UsageError(Exception):
+    """A problem the user can fix; the script prints it as one line and exits with code 2."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    def error(self, message):  # argparse would print the usage block first; keep errors to one line
+        raise UsageError(f"{message}; see --help")
+
+
+def check_numbers(args, positive, non_negative):
+    for name in positive + non_negative:
+        value, low = getattr(args, name), 1 if name in positive else 0
+        if value is not None and not (value >= low and math.isfinite(value)):
+            raise UsageError(f"--{name.replace('_', '-')} must be a finite number >= {low}, got {value}")
+    if not (0 < args.tau <= 1 and 0 <= args.discount < 1):
+        raise UsageError(f"--tau must be in (0, 1] and --discount in [0, 1), got {args.tau} and {args.discount}")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda was asked for but CUDA is not available; use --device cpu")
+
+
+def task_of(env_id):
+    """'Walker2d-v5' -> 'walker2d', 'AdroitHandDoor-v1' -> 'door'."""
+    name = env_id.split("-")[0].lower()
+    return name[len("adroithand"):] if name.startswith("adroithand") else name
+# ---- end shared -------------------------------------------------------------------------------
+
+
+# ---- shared: the dataset and the evaluation env -----------------------------------------------
+DATASET_KEYS = {"observations": np.float32, "actions": np.float32, "rewards": np.float32,
+                "next_observations": np.float32, "terminals": np.bool_, "timeouts": np.bool_,
+                "is_expert": np.bool_}
+# D4RL's reference scores, normalised score = 100 (R - min) / (max - min): make_contaminated.py writes
+# them into each dataset's metadata; this table serves an --env-id other than the dataset's.
+D4RL_REF_SCORES = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0),
+                   "walker2d": (1.629008, 4592.3), "door": (-56.512833, 2880.5693087298737),
+                   "hammer": (-274.856578, 12794.134825156867), "pen": (96.262799, 3076.8331017826877),
+                   "relocate": (-6.425911, 4233.877797728884)}
+
+
+def load_dataset(path):
+    """A contaminated-v1 .npz (docs/datasets.md) as (arrays, metadata). make_contaminated.py writes
+    valid files; these checks turn any other file into one line saying what is wrong."""
+    if not path or not os.path.isfile(path):
+        raise UsageError(f"dataset file '{path}' not found; build one with make_contaminated.py (README)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(str(data.pop("metadata")[()])) if "metadata" in data else None
+    except Exception as e:  # zip, pickle, format or JSON errors all mean: not a readable dataset
+        raise UsageError(f"cannot read '{path}' as an .npz with a JSON 'metadata' string ({type(e).__name__}: "
+                         f"{e}); rebuild it with make_contaminated.py")
+    missing = [k for k in DATASET_KEYS if k not in data] + ([] if meta is not None else ["metadata"])
+    if missing:
+        raise UsageError(f"'{path}' lacks the keys {missing}; see docs/datasets.md for the format")
+    obs = data["observations"]
+    n = obs.shape[0] if obs.ndim else 0
+    for key, dtype in DATASET_KEYS.items():
+        arr, ndim = data[key], 2 if key in ("observations", "actions", "next_observations") else 1
+        if arr.dtype != dtype:
+            raise UsageError(f"'{key}' in '{path}' has dtype {arr.dtype}, expected {np.dtype(dtype)}; "
+                             f"convert it with .astype(np.{np.dtype(dtype).name})")
+        if arr.ndim != ndim or len(arr) != n or (key == "next_observations" and arr.shape != obs.shape):
+            raise UsageError(f"'{key}' in '{path}' has shape {arr.shape}, expected ({n}{', dim' if ndim == 2 else ''})"
+                             f" with the rows of observations {obs.shape}")
+        if dtype == np.float32 and not np.isfinite(arr).all():
+            raise UsageError(f"'{key}' in '{path}' holds NaN or inf values; clean or rebuild the dataset")
+    if n == 0:
+        raise UsageError(f"'{path}' holds no transitions")
+    if not (isinstance(meta, dict) and meta.get("format") == "contaminated-v1" and
+            all(k in meta for k in ("env_id", "ref_min_score", "ref_max_score"))):
+        raise UsageError(f"'{path}' has metadata {str(meta)[:60]!r}, expected format 'contaminated-v1' with "
+                         f"env_id, ref_min_score and ref_max_score; see docs/datasets.md")
+    return data, meta
+
+
+def make_env(env_id):
+    import gymnasium as gym
+    if env_id.startswith("AdroitHand"):
+        try:
+            import gymnasium_robotics  # noqa: F401  (registers the Adroit envs)
+        except ImportError:
+            raise UsageError(f"{env_id} needs gymnasium-robotics: pip install -r requirements-extra.txt")
+    try:
+        return gym.make(env_id)
+    except Exception as e:
+        raise UsageError(f"cannot make env '{env_id}' ({type(e).__name__}: {e}); pass a gymnasium id "
+                         f"such as Walker2d-v5 with --env-id")
+
+
+def eval_env(args, data, meta):
+    """The evaluation env, its max_action and the reference scores of the env actually evaluated
+    (the dataset's metadata in the dataset's env, D4RL's table in another), with their source."""
+    env_id = args.env_id or meta["env_id"]
+    if env_id != meta["env_id"] and not args.allow_env_mismatch:
+        raise UsageError(f"the dataset was recorded in {meta['env_id']} but --env-id is {env_id}; drop --env-id "
+                         f"to evaluate in the dataset's env, or add --allow-env-mismatch")
+    env = make_env(env_id)
+    for name, space in (("observations", env.observation_space), ("actions", env.action_space)):
+        if space.shape != data[name].shape[1:]:
+            raise UsageError(f"dataset {name} have dim {data[name].shape[1]} but {env_id} has {space.shape}; "
+                             f"pass the matching --env-id")
+    high = env.action_space.high
+    if not (np.allclose(env.action_space.low, -high) and np.allclose(high, high[0])):
+        raise UsageError(f"{env_id}'s action box is not [-h, h] with one h for every dimension, "
+                         f"which this script assumes (max_action * tanh); rescale the env's actions")
+    if np.abs(data["actions"]).max() > high.max() + 1e-4:
+        raise UsageError(f"dataset actions reach {np.abs(data['actions']).max():.3f}, outside the action "
+                         f"bound {high.max()} of {env_id}; clip them with np.clip")
+    if env_id == meta["env_id"]:
+        return env, env_id, float(high[0]), (float(meta["ref_min_score"]), float(meta["ref_max_score"])), \
+            "the dataset's metadata"
+    ref = D4RL_REF_SCORES.get(task_of(env_id), (math.nan, math.nan))
+    return env, env_id, float(high[0]), ref, (f"D4RL's table for {env_id}" if task_of(env_id) in D4RL_REF_SCORES
+                                              else f"nowhere (none known for {env_id}): they are nan")
+# ---- end shared -------------------------------------------------------------------------------
+
+
+# ---- shared: the run folder, checkpoints and the policy file ----------------------------------
+def open_run(args, script):
+    """Resolve the flags (--resume: the saved ones), read the dataset, make the env, and create or
+    reopen the run folder with its config.json. Returns what main() needs as a namespace."""
+    if args.resume:
+        config_path = os.path.join(args.resume, "config.json")
+        if not os.path.isfile(config_path):
+            raise UsageError(f"'{args.resume}' is not a run folder (no config.json); pass the folder "
+                             f"printed by the run you want to continue")
+        with open(config_path) as f:
+            saved = json.load(f)
+        if args.total_updates not in (None, saved["total_updates"]):
+            saved["total_updates"] = args.total_updates  # continue to another length; remember it
+            atomic_write(config_path, lambda p: write_text(p, json.dumps(saved, indent=2)))
+        # A flag added after the run started takes the value that versions before it used.
+        args = argparse.Namespace(**{**vars(parse_args([])), **LEGACY_DEFAULTS, **saved, "resume": args.resume,
+                                     "device": args.device})
+    elif args.dataset is None:
+        raise UsageError("--dataset PATH is required (or --resume RUN_DIR); build one with make_contaminated.py")
+    args.total_updates = 1_000_000 if args.total_updates is None else args.total_updates
+    check_flags(args)
+    torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and
+                                                             torch.cuda.is_available()) else "cpu")
+    data, meta = load_dataset(args.dataset)
+    resolve_preset(args, args.env_id or meta["env_id"])
+    env, env_id, max_action, ref, ref_source = eval_env(args, data, meta)
+    name = args.run_name or f"{meta.get('setting', 'dataset')}__{script}__{args.seed}__{int(time.time())}"
+    run_dir = args.resume or os.path.join(args.runs_dir, name)
+    if not args.resume:
+        if os.path.exists(run_dir) and not args.overwrite:
+            raise UsageError(f"run folder '{run_dir}' exists; " + (
+                f"continue it with --resume {run_dir}" if os.path.isfile(os.path.join(run_dir, "checkpoint.pt"))
+                else "it has no checkpoint to resume: start it again in place with --overwrite")
+                + ", or pick another --run-name")
+        if os.path.exists(run_dir):
+            if not os.path.isfile(os.path.join(run_dir, "config.json")):
+                raise UsageError(f"'{run_dir}' is not a run folder (no config.json), so --overwrite leaves it "
+                                 f"alone; pick another --run-name")
+            shutil.rmtree(run_dir)
+        os.makedirs(run_dir)
+        args.run_name, args.env_id = name, env_id
+        config = dict(vars(args), algo=algo_name(args), dataset_metadata=meta)
+        atomic_write(os.path.join(run_dir, "config.json"), lambda p: write_text(p, json.dumps(config, indent=2)))
+    with open(os.path.join(run_dir, "config.json")) as f:
+        config = json.load(f)
+    print(f"{algo_name(args)} on {meta.get('setting', args.dataset)} ({len(data['rewards'])} transitions, env "
+          f"{env_id}, device {device}) -> {run_dir}; normalized scores use reference scores from {ref_source}")
+    return argparse.Namespace(args=args, script=script, device=device, data=data, env=env, max_action=max_action,
+                              ref=ref, dir=run_dir, config=config, ckpt_path=os.path.join(run_dir, "checkpoint.pt"))
+
+
+def load_checkpoint(run, nets, opts, tensors=None):
+    """For --resume: nets, optimisers, named tensors, the RNG and the logs from checkpoint.pt, loaded
+    in place. Returns the training state (step 0 and empty logs for a new run)."""
+    state = {"step": 0, "rows": [], "q_history": {"step": [], "expert": [], "nonexpert": []}, "stats": {}}
+    if not run.args.resume:
+        return state
+    again = f"start it again in place: its first command (flags in {run.dir}/config.json) with --overwrite"
+    if not os.path.isfile(run.ckpt_path):
+        raise UsageError(f"'{run.dir}' has no checkpoint.pt (it stopped before its first save); {again}")
+    try:
+        ckpt = torch.load(run.ckpt_path, weights_only=True, map_location=run.device)
+        for key, module in [*nets.items(), *(("opt_" + k, o) for k, o in opts.items())]:
+            module.load_state_dict(ckpt[key])
+        with torch.no_grad():
+            for key, tensor in (tensors or {}).items():
+                tensor.copy_(ckpt[key])
+    except Exception as e:
+        raise UsageError(f"cannot load '{run.ckpt_path}' ({type(e).__name__}: {e}); it is damaged or from "
+                         f"another version: {again}")
+    torch.set_rng_state(ckpt["rng_cpu"].cpu())  # map_location moved it
+    if run.device.type == "cuda" and "rng_cuda" in ckpt:
+        torch.cuda.set_rng_state(ckpt["rng_cuda"].cpu())
+    state.update(step=ckpt["step"], stats=ckpt["stats"], rows=json.loads(ckpt["rows"]),
+                 q_history=json.loads(ckpt["q_history"]))
+    print(f"resumed {run.dir} at update {state['step']}")
+    return state
+
+
+def save_checkpoint(run, step, nets, opts, state, tensors=None):
+    ckpt = {"step": step, "rows": json.dumps(state["rows"]), "q_history": json.dumps(state["q_history"]),
+            "stats": state["stats"], "rng_cpu": torch.get_rng_state(),
+            **{key: t.detach().clone() for key, t in (tensors or {}).items()},
+            **{key: m.state_dict() for key, m in nets.items()},
+            **{"opt_" + key: o.state_dict() for key, o in opts.items()}}
+    if run.device.type == "cuda":
+        ckpt["rng_cuda"] = torch.cuda.get_rng_state()
+    atomic_write(run.ckpt_path, lambda p: torch.save(ckpt, p))
+
+
+def save_policy(run, actor, obs_mean, obs_std, state):
+    """policy.pt (docs/formats.md): everything needed to act, loadable with weights_only=True; and
+    q_values.npz, the held-out Q values of every evaluation (Fig. 6)."""
+    policy = {"format": "policy-v1", "algo": run.config["algo"], "env_id": run.args.env_id,
+              "obs_dim": actor.net[0].in_features, "act_dim": actor.net[-1].out_features // POLICY_HEADS,
+              "max_action": float(actor.max_action), "hidden": [256, 256], "output": POLICY_OUTPUT,
+              "obs_mean": obs_mean.cpu().clone(), "obs_std": obs_std.cpu().clone(),
+              "actor": {k: v.cpu().clone() for k, v in actor.net.state_dict().items()},
+              "config": json.dumps(run.config)}
+    atomic_write(os.path.join(run.dir, "policy.pt"), lambda p: torch.save(policy, p))
+    q = {f"q_{k}": np.array(state["q_history"][k], dtype=np.float32) for k in ("expert", "nonexpert")}
+    atomic_write(os.path.join(run.dir, "q_values.npz"),
+                 lambda p: save_npz(p, step=np.array(state["q_history"]["step"]), **q))
+
+
 def atomic_write(path, write):
     """Write via a temporary file in the same folder, then rename: never a half-written file."""
     tmp = f"{path}.{os.getpid()}.tmp"
@@ -593,194 +801,114 @@ def write_text(path, text):
 def save_npz(path, **arrays):
     with open(path, "wb") as f:  # a file object keeps numpy from appending ".npz" to the temp name
         np.savez_compressed(f, **arrays)
+# ---- end shared -------------------------------------------------------------------------------
+
+
+# ---- shared: metrics, logging and signals -----------------------------------------------------
+def accumulate(stats, metrics):
+    """Add one update's metrics to the running sums in `stats` (maximum for *_max), on the device."""
+    for key, value in metrics.items():
+        value = value.detach()
+        if key not in stats:
+            stats[key] = value.clone()
+        else:
+            stats[key] = torch.maximum(stats[key], value) if key.endswith("_max") else stats[key] + value
+        stats["n/" + key] = stats.get("n/" + key, 0) + 1
+
+
+class Logger:
+    """progress.csv (CSV_FIELDS), optional TensorBoard and wandb, and the stdout line (docs/outputs.md)."""
+
+    def __init__(self, run, start):
+        self.run, self.writer, self.t_last, self.it_last = run, None, time.time(), start
+        if run.args.tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                self.writer = SummaryWriter(run.dir)
+            except ImportError:
+                print("warning: --tensorboard needs `pip install tensorboard`; logging to CSV only", file=sys.stderr)
+        if run.args.track:
+            import wandb
+            wandb.init(project=run.args.wandb_project, name=run.config["run_name"], config=run.config, resume="allow")
+
+    def evaluation(self, state, it, returns, diag, qs):
+        """Append one row: the evaluation, the means of the update metrics since the last row, diag/."""
+        ref_min, ref_max = self.run.ref
+        stats, ret = state["stats"], float(np.mean(returns))
+        row = {"step": it, "eval/return": ret, "eval/return_std": float(np.std(returns)),
+               "eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min), **diag,
+               **{k: float(v) / (1 if k.endswith("_max") else stats["n/" + k])
+                  for k, v in stats.items() if not k.startswith("n/")},
+               "eval/episode_returns": " ".join(f"{r:.1f}" for r in returns)}  # episode i: env seed seed+100+i
+        stats.clear()
+        state["rows"].append(row)
+        atomic_write(os.path.join(self.run.dir, "progress.csv"), lambda p: write_csv(p, state["rows"]))
+        state["q_history"]["step"].append(it)
+        for k in ("expert", "nonexpert"):
+            state["q_history"][k].append(qs.get(k, np.zeros(0, np.float32)).tolist())
+        now = time.time()
+        self.sps, self.t_last, self.it_last = (it - self.it_last) / max(now - self.t_last, 1e-9), now, it
+        numbers = {**{k: v for k, v in row.items() if not isinstance(v, str)}, "charts/SPS": self.sps}
+        if self.writer:
+            for k, v in numbers.items():
+                self.writer.add_scalar(k, v, it)
+        if self.run.args.track:
+            import wandb
+            wandb.log(numbers, step=it)
+        return row
+
+    def close(self):
+        if self.writer:
+            self.writer.close()
+        print(f"done: {self.run.dir}/policy.pt, progress.csv")
 
 
 def write_csv(path, rows):
-    def write(tmp):
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(rows)
-    atomic_write(path, write)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
 
 
-def policy_file(actor, env_id, obs_mean, obs_std, algo, config):
-    """The documented policy.pt (docs/bear.md): loadable with weights_only=True. Output
-    'tanh_gaussian': the last layer gives 2 * act_dim values, the first half the mean;
-    the deterministic action is max_action * tanh(mean)."""
-    return {"format": "policy-v1", "algo": algo, "env_id": env_id,
-            "obs_dim": actor.net[0].in_features, "act_dim": actor.net[-1].out_features // 2,
-            "max_action": float(actor.max_action), "hidden": [256, 256], "output": "tanh_gaussian",
-            "obs_mean": obs_mean.cpu().clone(), "obs_std": obs_std.cpu().clone(),
-            "actor": {k: v.cpu().clone() for k, v in actor.net.state_dict().items()},
-            "config": json.dumps(config)}
+class StopOnSignal:
+    """Within `with StopOnSignal() as stop:`, Ctrl-C (SIGINT) or SIGTERM set stop.requested: the loop
+    finishes the current update, saves a checkpoint and exits 130. A second signal stops at once
+    (the last checkpoint stays). Handlers are installed in the main thread only."""
+
+    def __enter__(self):
+        self.requested, self.saved = False, {}
+        if threading.current_thread() is threading.main_thread():
+            self.saved = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(f"{signal.Signals(signum).name}: finishing the current update, then saving a checkpoint "
+              f"(again to stop at once)", file=sys.stderr, flush=True)
+
+    def exit(self, run, it):
+        print(f"interrupted at update {it}; checkpoint saved; continue with: python {run.script}.py --resume "
+              f"{run.dir}", flush=True)
+        return 130
 
 
-def algo_name(args):
-    return {(True, True): "BEAR++", (True, False): "BEAR-QL+GP", (False, True): "BEAR-QL+CR",
-            (False, False): "BEAR-QL"}[(args.gp_lambda > 0, args.cr)]
-
-
-def setup_run(args):
-    """Resolve flags and the run folder; on --resume the saved flags are used."""
-    if args.resume:
-        config_path = os.path.join(args.resume, "config.json")
-        if not os.path.isfile(config_path):
-            raise UsageError(f"'{args.resume}' is not a run folder (no config.json); pass the folder "
-                             f"printed by the run you want to continue")
-        with open(config_path) as f:
-            saved = json.load(f)
-        if args.total_updates is not None and args.total_updates != saved["total_updates"]:
-            saved["total_updates"] = args.total_updates  # continue to another length; remember it
-            atomic_write(config_path, lambda p: write_text(p, json.dumps(saved, indent=2)))
-        saved.update(resume=args.resume, device=args.device)
-        args = argparse.Namespace(**saved)
-        return args, args.resume
-    if args.dataset is None:
-        raise UsageError("--dataset PATH is required (or --resume RUN_DIR); build one with make_contaminated.py")
-    args.total_updates = 1_000_000 if args.total_updates is None else args.total_updates
-    return args, None
-
-
-def main(argv=None):
-    args, run_dir = setup_run(parse_args(argv))
-    check_flags(args)
-    torch.set_num_threads(args.threads)
-    device = torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and
-                                                             torch.cuda.is_available()) else "cpu")
-    data, meta = load_dataset(args.dataset)
-    env_id = args.env_id or meta["env_id"]
-    resolve_preset(args, env_id)
-    env = make_env(env_id)
-    max_action = check_env(env, data)
-    algo = algo_name(args)
-    if run_dir is None:
-        name = args.run_name or f"{meta.get('setting', 'dataset')}__bear_pp__{args.seed}__{int(time.time())}"
-        run_dir = os.path.join(args.runs_dir, name)
-        if os.path.exists(run_dir):
-            raise UsageError(f"run folder '{run_dir}' exists; pick another --run-name or --resume it")
-        os.makedirs(run_dir)
-        args.run_name, args.env_id = name, env_id
-        config = dict(vars(args), algo=algo, dataset_metadata=meta)
-        atomic_write(os.path.join(run_dir, "config.json"), lambda p: write_text(p, json.dumps(config, indent=2)))
-    with open(os.path.join(run_dir, "config.json")) as f:
-        config = json.load(f)
-
-    torch.manual_seed(args.seed)
-    train, held = split_data(data, args.diag_size, args.seed)
-    # Optional state normalisation (TD3+BC's: training data mean and std + 1e-3); off by default
-    obs = torch.as_tensor(train["observations"], device=device)
-    obs_mean = obs.mean(0) if args.normalize_states else torch.zeros(obs.shape[1], device=device)
-    obs_std = (obs.std(0, correction=0) + 1e-3  # population std, as numpy's in the TD3+BC reference
-               if args.normalize_states else torch.ones(obs.shape[1], device=device))
-    norm = lambda x: (torch.as_tensor(x, device=device) - obs_mean) / obs_std  # noqa: E731
-    # The whole dataset lives on the device; indices are drawn there too.
-    S, S2 = norm(train["observations"]), norm(train["next_observations"])
-    A = torch.as_tensor(train["actions"], device=device)
-    R = torch.as_tensor(train["rewards"], device=device)
-    ND = 1.0 - torch.as_tensor(train["terminals"], device=device).float()  # timeouts do bootstrap
-    held = {k: {"observations": norm(v["observations"]), "actions": torch.as_tensor(v["actions"], device=device)}
-            for k, v in held.items()}
-    n, obs_dim, act_dim = len(R), S.shape[1], A.shape[1]
-
-    actor, critic = Actor(obs_dim, act_dim, max_action).to(device), Critic(obs_dim, act_dim).to(device)
-    critic_t, vae = Critic(obs_dim, act_dim).to(device), VAE(obs_dim, act_dim, max_action).to(device)
-    critic_t.load_state_dict(critic.state_dict())
-    log_alpha = nn.Parameter(torch.zeros((), device=device))  # alpha = 1 at the start (rlkit)
-    opts = (torch.optim.Adam(actor.parameters(), lr=args.lr_actor),
-            torch.optim.Adam(critic.parameters(), lr=args.lr_critic),
-            torch.optim.Adam(vae.parameters(), lr=args.lr_vae),
-            torch.optim.Adam([log_alpha], lr=args.lr_alpha))
-    nets = (actor, critic, critic_t, vae)
-    modules = dict(zip(CKPT_MODULES, nets + opts))
-
-    rows, q_history, start, stats = [], {"step": [], "expert": [], "nonexpert": []}, 0, {}
-    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
-    if args.resume:
-        if not os.path.isfile(ckpt_path):
-            raise UsageError(f"'{run_dir}' has no checkpoint.pt yet; start it again without --resume")
-        try:
-            ckpt = torch.load(ckpt_path, weights_only=True, map_location=device)
-            for key, module in modules.items():
-                module.load_state_dict(ckpt[key])
-            with torch.no_grad():
-                log_alpha.copy_(ckpt["log_alpha"])
-        except Exception as e:
-            raise UsageError(f"cannot load '{ckpt_path}' ({type(e).__name__}: {e}); it is damaged or from "
-                             f"another version: start the run again without --resume")
-        torch.set_rng_state(ckpt["rng_cpu"].cpu())  # map_location moved it
-        if device.type == "cuda" and "rng_cuda" in ckpt:
-            torch.cuda.set_rng_state(ckpt["rng_cuda"].cpu())
-        start, stats = ckpt["step"], ckpt["stats"]
-        rows = json.loads(ckpt["rows"])
-        q_history = {k: list(v) for k, v in json.loads(ckpt["q_history"]).items()}
-        print(f"resumed {run_dir} at update {start}")
-
-    writer = None
-    if args.tensorboard:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-            writer = SummaryWriter(run_dir)
-        except ImportError:
-            print("warning: --tensorboard needs `pip install tensorboard`; logging to CSV only", file=sys.stderr)
-    if args.track:
-        import wandb
-        wandb.init(project=args.wandb_project, name=config["run_name"], config=config, resume="allow")
-
-    print(f"{algo} on {meta.get('setting', args.dataset)} ({n} transitions, env {env_id}, kernel {args.kernel}, "
-          f"device {device}) -> {run_dir}")
-    ref_min, ref_max = float(meta["ref_min_score"]), float(meta["ref_max_score"])
-    t0, t_last, it_last = time.time(), time.time(), start
-    for it in range(start + 1, args.total_updates + 1):
-        idx = torch.randint(0, n, (args.batch_size,), device=device)
-        update(it, (S[idx], A[idx], R[idx], S2[idx], ND[idx]), nets, log_alpha, opts, args, max_action, stats)
-
-        if it % args.eval_every == 0 or it == args.total_updates:
-            ret, ret_std = evaluate(actor, critic, env, args.eval_episodes, args.seed + 100, obs_mean, obs_std,
-                                    device, args.eval_samples)
-            diag, qs = diagnostics(actor, critic, held)
-            row = {"step": it, "eval/return": ret, "eval/return_std": ret_std,
-                   "eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min), **read_stats(stats), **diag}
-            rows.append(row)
-            write_csv(os.path.join(run_dir, "progress.csv"), rows)
-            q_history["step"].append(it)
-            for k in ("expert", "nonexpert"):
-                q_history[k].append(qs.get(k, np.zeros(0, np.float32)).tolist())
-            sps = (it - it_last) / (time.time() - t_last)
-            t_last, it_last = time.time(), it
-            if writer:
-                for k, v in row.items():
-                    writer.add_scalar(k, v, it)
-                writer.add_scalar("charts/SPS", sps, it)
-            if args.track:
-                wandb.log({**row, "charts/SPS": sps}, step=it)
-            print(f"update {it:>8}  return {ret:9.1f}  normalized {row['eval/normalized_score']:6.1f}  "
-                  f"critic {row.get('losses/critic', float('nan')):8.3f}  mmd {row.get('bear/mmd', float('nan')):.4f}  "
-                  f"alpha {row.get('bear/alpha', float('nan')):.3g}  gp {row.get('losses/gp', 0):.4f}  "
-                  f"|grad_a Q| {row.get('gp/grad_norm_mean', float('nan')):.3f}  SPS {sps:.0f}", flush=True)
-
-        if args.save_every and (it % args.save_every == 0 or it == args.total_updates):  # end too: extendable
-            ckpt = {"step": it, "rows": json.dumps(rows), "q_history": json.dumps(q_history), "stats": stats,
-                    "rng_cpu": torch.get_rng_state(), "log_alpha": log_alpha.detach().clone(),
-                    **{key: module.state_dict() for key, module in modules.items()}}
-            if device.type == "cuda":
-                ckpt["rng_cuda"] = torch.cuda.get_rng_state()
-            atomic_write(ckpt_path, lambda p: torch.save(ckpt, p))
-
-    atomic_write(os.path.join(run_dir, "policy.pt"),
-                 lambda p: torch.save(policy_file(actor, env_id, obs_mean, obs_std, algo, config), p))
-    q_arrays = {f"q_{k}": np.array(q_history[k], dtype=np.float32) for k in ("expert", "nonexpert")}
-    atomic_write(os.path.join(run_dir, "q_values.npz"),
-                 lambda p: save_npz(p, step=np.array(q_history["step"]), **q_arrays))
-    if writer:
-        writer.close()
-    print(f"done in {time.time() - t0:.0f} s: {run_dir}/policy.pt, progress.csv")
-    return 0
-
-
-if __name__ == "__main__":
+def cli():
     try:
         sys.exit(main())
     except UsageError as e:
         print("error: " + " ".join(str(e).split()), file=sys.stderr)  # one line, even around a library's message
         sys.exit(2)
+    except KeyboardInterrupt:
+        print("stopped at once; the run folder keeps its last checkpoint (continue with --resume)", file=sys.stderr)
+        sys.exit(130)
+# ---- end shared -------------------------------------------------------------------------------
+
+
+if __name__ == "__main__":
+    cli()

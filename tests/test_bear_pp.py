@@ -44,6 +44,14 @@ def float64():
 # MMD (rlkit: laplacian exp(-sum|x-y| / (2 sigma)), gaussian exp(-sum (x-y)^2 / (2 sigma)),
 # MMD = sqrt(kxx + kyy - 2 kxy + 1e-6))
 # ----------------------------------------------------------------------------------------------
+
+def make_opts(nets, log_alpha, args):
+    """The script's four Adams, by name (as in bear_pp.main)."""
+    return {"actor": torch.optim.Adam(nets["actor"].parameters(), lr=args.lr_actor),
+            "critic": torch.optim.Adam(nets["critic"].parameters(), lr=args.lr_critic),
+            "vae": torch.optim.Adam(nets["vae"].parameters(), lr=args.lr_vae),
+            "alpha": torch.optim.Adam([log_alpha], lr=args.lr_alpha)}
+
 def mmd_double_loop(x, y, kernel, sigma):
     out = []
     for b in range(x.shape[0]):
@@ -155,16 +163,23 @@ def test_lagrange_multiplier_rises_falls_and_stays_clamped():
 # ----------------------------------------------------------------------------------------------
 # GP (Eq. 10) and CR weights (Eq. 12)
 # ----------------------------------------------------------------------------------------------
-class LinearCritic(nn.Module):
-    """Q_i(s, a) = w_i . a + |s|^2: grad_a Q_i = w_i exactly."""
+class LinearQ(nn.Module):
+    """Q(s, a) = w . a + |s|^2 on x = [s, a]: grad_a Q = w exactly."""
 
+    def __init__(self, w):
+        super().__init__()
+        self.w = nn.Parameter(torch.tensor(w))
+
+    def forward(self, x):
+        s, a = x[:, :-len(self.w)], x[:, -len(self.w):]
+        return (a @ self.w + s.pow(2).sum(-1))[:, None]
+
+
+class LinearCritic(nn.Module):
     def __init__(self, w1, w2):
         super().__init__()
-        self.w1, self.w2 = nn.Parameter(torch.tensor(w1)), nn.Parameter(torch.tensor(w2))
-
-    def forward(self, s, a, a2=None):
-        a2 = a if a2 is None else a2
-        return a @ self.w1 + s.pow(2).sum(-1), a2 @ self.w2 + s.pow(2).sum(-1)
+        self.q1, self.q2 = LinearQ(w1), LinearQ(w2)
+        self.w1, self.w2 = self.q1.w, self.q2.w
 
 
 def test_gradient_penalty_closed_form():
@@ -194,7 +209,7 @@ def test_gradient_penalty_matches_td3bc_pp():
 
 def test_gp_actions_random_repeats_states_in_the_box():
     s, a = torch.randn(5, 3), torch.zeros(5, 2)
-    s_rep, a_rep = bear_pp.gp_actions("random", s, a, None, 16, 0.4)
+    s_rep, a_rep = bear_pp.gp_pairs("random", s, a, None, 16, 0.4)
     assert s_rep.shape == (80, 3) and a_rep.shape == (80, 2)
     assert torch.equal(s_rep[5:10], s) and a_rep.abs().max() <= 0.4 and a_rep.std() > 0.1
 
@@ -304,28 +319,24 @@ def test_update_equals_independent_bear_ql(float64, monkeypatch, cr, warmup, ker
     first `warmup` updates train the actor on the constraint alone."""
     torch.manual_seed(4)
     obs_dim, act_dim, B = 3, 2, 8
-    nets = (bear_pp.Actor(obs_dim, act_dim, 1.0), bear_pp.Critic(obs_dim, act_dim),
-            bear_pp.Critic(obs_dim, act_dim), bear_pp.VAE(obs_dim, act_dim, 1.0))
-    nets[2].load_state_dict(nets[1].state_dict())
-    ref_nets = copy.deepcopy(nets)
+    nets = {"actor": bear_pp.Actor(obs_dim, act_dim, 1.0), "critic": bear_pp.Critic(obs_dim, act_dim),
+            "critic_t": bear_pp.Critic(obs_dim, act_dim), "vae": bear_pp.VAE(obs_dim, act_dim, 1.0)}
+    nets["critic_t"].load_state_dict(nets["critic"].state_dict())
+    ref_nets = copy.deepcopy(list(nets.values()))
     log_alpha, ref_log_alpha = nn.Parameter(torch.zeros(())), nn.Parameter(torch.zeros(()))
     batch = (torch.randn(B, obs_dim), torch.rand(B, act_dim) * 2 - 1, torch.randn(B), torch.randn(B, obs_dim),
              (torch.rand(B) > 0.3).double())
     args = bear_pp.parse_args(["--gp-lambda", "0", "--cr" if cr else "--no-cr", "--warmup-steps", str(warmup),
                                "--kernel", kernel])
     bear_pp.resolve_preset(args, "Hopper-v5")
-    opts = (torch.optim.Adam(nets[0].parameters(), lr=args.lr_actor),
-            torch.optim.Adam(nets[1].parameters(), lr=args.lr_critic),
-            torch.optim.Adam(nets[3].parameters(), lr=args.lr_vae), torch.optim.Adam([log_alpha], lr=args.lr_alpha))
+    opts = make_opts(nets, log_alpha, args)
     monkeypatch.setattr(torch, "randn", fixed_noise)
-    stats = {}
-    bear_pp.update(1, batch, nets, log_alpha, opts, args, 1.0, stats)
+    got = {k: v.item() for k, v in bear_pp.update(1, batch, nets, opts, log_alpha, args, 1.0).items()}
     expected = reference_step(*ref_nets, ref_log_alpha, batch, 1, warmup, kernel, cr)
-    got = bear_pp.read_stats(stats)
     for key, value in expected.items():
         assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
     assert "losses/gp" not in got
-    for net, ref in zip(nets, ref_nets):
+    for net, ref in zip(nets.values(), ref_nets):
         for (name, p), p_ref in zip(net.named_parameters(), ref.parameters()):
             torch.testing.assert_close(p, p_ref, rtol=1e-9, atol=1e-12, msg=f"{type(net).__name__}.{name}")
     torch.testing.assert_close(log_alpha, ref_log_alpha)
@@ -333,15 +344,13 @@ def test_update_equals_independent_bear_ql(float64, monkeypatch, cr, warmup, ker
 
 def test_gp_runs_every_gp_every_updates():
     torch.manual_seed(5)
-    nets = (bear_pp.Actor(3, 2, 1.0), bear_pp.Critic(3, 2), bear_pp.Critic(3, 2), bear_pp.VAE(3, 2, 1.0))
-    log_alpha = nn.Parameter(torch.zeros(()))
-    opts = tuple(torch.optim.Adam(p, lr=1e-4) for p in
-                 (nets[0].parameters(), nets[1].parameters(), nets[3].parameters(), [log_alpha]))
     args = bear_pp.parse_args(["--gp-every", "3", "--gp-repeats", "2"])
     bear_pp.resolve_preset(args, "Hopper-v5")
+    nets, log_alpha = bear_pp.make_nets(3, 2, 1.0, "torch", torch.device("cpu"))
+    opts = make_opts(nets, log_alpha, args)
     stats, batch = {}, (torch.randn(4, 3), torch.rand(4, 2), torch.randn(4), torch.randn(4, 3), torch.ones(4))
     for it in range(1, 7):
-        bear_pp.update(it, batch, nets, log_alpha, opts, args, 1.0, stats)
+        bear_pp.accumulate(stats, bear_pp.update(it, batch, nets, opts, log_alpha, args, 1.0))
     assert stats["n/losses/gp"] == 2 and stats["n/losses/critic"] == 6
 
 
@@ -370,27 +379,30 @@ def test_evaluate_picks_the_highest_q1_sample():
             return -(x[..., -1:] - 0.3) ** 2
 
     env = OneStepEnv()
-    ret, _ = bear_pp.evaluate(Candidates(), Q1(), env, 1, 0, torch.zeros(2), torch.ones(2), torch.device("cpu"), 3)
-    assert ret == 1.0 and env.action.tolist() == [0.25]
+    returns = bear_pp.evaluate(Candidates(), Q1(), env, 1, 0, torch.zeros(2), torch.ones(2), torch.device("cpu"), 3)
+    assert returns == [1.0] and env.action.tolist() == [0.25]
     bear_pp.evaluate(Candidates(), Q1(), env, 1, 0, torch.zeros(2), torch.ones(2), torch.device("cpu"), 0)
     assert env.action.tolist() == pytest.approx([0.7])
 
 
 @pytest.mark.parametrize("flags,env_id,expected", [
-    (["--preset", "paper"], "Hopper-v5", ("laplacian", 1.0)),
-    (["--preset", "paper"], "Walker2d-v5", ("laplacian", 1.0)),
-    (["--preset", "paper"], "HalfCheetah-v5", ("gaussian", 1.0)),
-    (["--preset", "paper"], "AdroitHandPen-v1", ("gaussian", 1.0)),
-    (["--preset", "paper"], "AdroitHandRelocate-v1", ("gaussian", 0.1)),
-    (["--preset", "paper", "--kernel", "gaussian", "--gp-lambda", "0"], "Hopper-v5", ("gaussian", 0.0)),
-    ([], "HalfCheetah-v5", ("laplacian", 1.0)),
+    (["--preset", "paper"], "Hopper-v5", ("laplacian", 20.0, 1.0)),
+    (["--preset", "paper"], "Walker2d-v5", ("laplacian", 20.0, 1.0)),
+    (["--preset", "paper"], "HalfCheetah-v5", ("gaussian", 20.0, 1.0)),
+    (["--preset", "paper"], "AdroitHandDoor-v1", ("gaussian", 50.0, 1.0)),
+    (["--preset", "paper"], "AdroitHandPen-v1", ("gaussian", 50.0, 1.0)),
+    (["--preset", "paper"], "AdroitHandRelocate-v1", ("gaussian", 50.0, 0.1)),
+    (["--preset", "paper", "--kernel", "gaussian", "--gp-lambda", "0", "--mmd-sigma", "7"], "Hopper-v5",
+     ("gaussian", 7.0, 0.0)),
+    ([], "HalfCheetah-v5", ("laplacian", 20.0, 1.0)),
+    ([], "AdroitHandDoor-v1", ("laplacian", 20.0, 1.0)),
 ])
-def test_preset_paper_kernel_and_gp_lambda(flags, env_id, expected):
-    """d4rl_evaluations kernels (laplacian hopper/walker2d, gaussian halfcheetah/Adroit), Table 6 lambda_GP;
-    explicit flags win."""
+def test_preset_paper_kernel_sigma_and_gp_lambda(flags, env_id, expected):
+    """MuJoCo: the d4rl_evaluations BEAR README (laplacian hopper/walker2d, gaussian halfcheetah, sigma 20);
+    Adroit: the launcher's default (gaussian, sigma 50); Table 6 lambda_GP; explicit flags win."""
     args = bear_pp.parse_args(flags)
     bear_pp.resolve_preset(args, env_id)
-    assert (args.kernel, args.gp_lambda) == expected
+    assert (args.kernel, args.mmd_sigma, args.gp_lambda) == expected
 
 
 # ----------------------------------------------------------------------------------------------
@@ -476,7 +488,8 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
     cases = {"missing file": ["--dataset", "nope.npz"],
              "missing key": ["--dataset", "nokey.npz"],
              "NaN": ["--dataset", "nan.npz"],
-             "dims vs env": ["--dataset", "good.npz", "--env-id", "Walker2d-v5"],
+             "dims vs env": ["--dataset", "good.npz", "--env-id", "Walker2d-v5", "--allow-env-mismatch"],
+             "env vs dataset": ["--dataset", "good.npz", "--env-id", "Walker2d-v5"],
              "sigma": ["--dataset", "good.npz", "--mmd-sigma", "0"],
              "epsilon": ["--dataset", "good.npz", "--epsilon", "nan"],
              "mix": ["--dataset", "good.npz", "--target-mix", "1.5"],
@@ -486,7 +499,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
              "damaged checkpoint": ["--resume", "damaged"]}
     procs = {name: start([*argv, "--runs-dir", "runs"], tmp_path) for name, argv in cases.items()}
     expected_words = {"missing file": "not found", "missing key": "terminals", "NaN": "NaN",
-                      "dims vs env": "dim", "sigma": "--mmd-sigma", "epsilon": "--epsilon",
+                      "dims vs env": "dim", "env vs dataset": "--allow-env-mismatch", "sigma": "--mmd-sigma", "epsilon": "--epsilon",
                       "mix": "--target-mix", "batch": "--batch-size", "preset": "preset", "resume": "run folder",
                       "damaged checkpoint": "cannot load"}
     for name, proc in procs.items():
@@ -504,22 +517,21 @@ def test_closed_form_gp_gives_same_losses_over_100_updates(float64):
     losses = []
     for closed in (False, True):
         torch.manual_seed(5)
-        nets = (bear_pp.Actor(3, 2, 1.0), bear_pp.Critic(3, 2), bear_pp.Critic(3, 2), bear_pp.VAE(3, 2, 1.0))
-        log_alpha = nn.Parameter(torch.zeros(()))
-        opts = tuple(torch.optim.Adam(p, lr=1e-3) for p in
-                     (nets[0].parameters(), nets[1].parameters(), nets[3].parameters(), [log_alpha]))
         args = bear_pp.parse_args(["--gp-every", "2", "--gp-repeats", "2", "--gp-k", "0.05", "--warmup-steps", "50",
+                                   "--lr-actor", "1e-3", "--lr-critic", "1e-3", "--lr-vae", "1e-3",
                                    *(["--gp-closed-form"] if closed else [])])
         bear_pp.resolve_preset(args, "Hopper-v5")
+        nets, log_alpha = bear_pp.make_nets(3, 2, 1.0, "torch", torch.device("cpu"))
+        opts = make_opts(nets, log_alpha, args)
         g = torch.Generator().manual_seed(1)
         out = []
         for it in range(1, 101):
             batch = (torch.randn(8, 3, generator=g), torch.rand(8, 2, generator=g) * 2 - 1,
                      torch.randn(8, generator=g), torch.randn(8, 3, generator=g), torch.ones(8))
-            stats = {}
-            bear_pp.update(it, batch, nets, log_alpha, opts, args, 1.0, stats)
+            stats = bear_pp.update(it, batch, nets, opts, log_alpha, args, 1.0)
             out.append([stats[k].item() for k in ("losses/critic", "losses/gp", "losses/actor") if k in stats])
         losses.append(out)
     assert sum(len(row) == 3 for row in losses[0]) == 50 and any(row[1] > 0 for row in losses[0] if len(row) == 3)
     for row_a, row_b in zip(*losses):
         assert np.allclose(row_a, row_b, rtol=1e-5, atol=1e-5)
+

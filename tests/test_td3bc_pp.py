@@ -27,16 +27,23 @@ def dataset(tmp_path_factory):
 
 
 # ---------------------------------------------------------------- GP (Eq. 10)
-class LinearCritic(nn.Module):
-    """Q_i(s, a) = c_i . a + sum(s): grad_a Q_i = c_i everywhere, known in closed form."""
+class LinearQ(nn.Module):
+    """Q(s, a) = c . a + sum(s) on x = [s, a]: grad_a Q = c everywhere, known in closed form."""
 
+    def __init__(self, c):
+        super().__init__()
+        self.c = nn.Parameter(torch.tensor(c))
+
+    def forward(self, x):
+        s, a = x[:, :-len(self.c)], x[:, -len(self.c):]
+        return (a @ self.c + s.sum(-1))[:, None]
+
+
+class LinearCritic(nn.Module):
     def __init__(self, c1, c2):
         super().__init__()
-        self.c1, self.c2 = nn.Parameter(torch.tensor(c1)), nn.Parameter(torch.tensor(c2))
-
-    def forward(self, s, a, a2=None):
-        a2 = a if a2 is None else a2
-        return a @ self.c1 + s.sum(-1), a2 @ self.c2 + s.sum(-1)
+        self.q1, self.q2 = LinearQ(c1), LinearQ(c2)
+        self.c1, self.c2 = self.q1.c, self.q2.c
 
 
 def test_gp_value_matches_closed_form():
@@ -82,7 +89,7 @@ def test_gp_on_mlp_critic_matches_separate_gradients():
 
 def test_gp_random_actions_fill_the_box_with_repeated_states():
     s, a = torch.randn(10, 4), torch.zeros(10, 2)
-    s_rep, a_rep = T.gp_actions("random", s, a, None, repeats=16, max_action=2.0)
+    s_rep, a_rep = T.gp_pairs("random", s, a, None, repeats=16, max_action=2.0)
     assert s_rep.shape == (160, 4) and a_rep.shape == (160, 2)
     assert torch.equal(s_rep[:10], s) and torch.equal(s_rep[150:], s)
     assert a_rep.min() >= -2.0 and a_rep.max() <= 2.0 and a_rep.min() < -1.0 and a_rep.max() > 1.0
@@ -151,8 +158,9 @@ def reference_td3bc_step(it, batch, nets, opts, alpha=2.5, discount=0.99, tau=0.
 def make_nets(seed=0, obs_dim=5, act_dim=3):
     torch.manual_seed(seed)
     actor, critic = T.Actor(obs_dim, act_dim, 1.0), T.Critic(obs_dim, act_dim)
-    nets = (actor, critic, copy.deepcopy(actor), copy.deepcopy(critic))
-    opts = (torch.optim.Adam(actor.parameters(), lr=3e-4), torch.optim.Adam(critic.parameters(), lr=3e-4))
+    nets = {"actor": actor, "critic": critic, "actor_t": copy.deepcopy(actor), "critic_t": copy.deepcopy(critic)}
+    opts = {"actor": torch.optim.Adam(actor.parameters(), lr=3e-4),
+            "critic": torch.optim.Adam(critic.parameters(), lr=3e-4)}
     return nets, opts
 
 
@@ -160,22 +168,21 @@ def test_gp0_nocr_equals_independent_td3bc():
     args = T.parse_args(["--dataset", "x", "--gp-lambda", "0", "--no-cr"])
     T.resolve_preset(args, "Hopper-v5")
     ours, ours_opt = make_nets()
-    ref = copy.deepcopy(ours)
+    ref = copy.deepcopy([ours[k] for k in ("actor", "critic", "actor_t", "critic_t")])
     ref_opt = (torch.optim.Adam(ref[0].parameters(), lr=3e-4), torch.optim.Adam(ref[1].parameters(), lr=3e-4))
     g = torch.Generator().manual_seed(1)
     for it in range(1, 7):
         batch = (torch.randn(32, 5, generator=g), torch.rand(32, 3, generator=g) * 2 - 1,
                  torch.randn(32, generator=g), torch.randn(32, 5, generator=g),
                  (torch.rand(32, generator=g) > 0.1).float())
-        stats = {}
         torch.manual_seed(100 + it)
-        T.update(it, batch, ours, ours_opt, args, 1.0, stats)
+        stats = T.update(it, batch, ours, ours_opt, args, 1.0)
         torch.manual_seed(100 + it)
         c_ref, a_ref = reference_td3bc_step(it, batch, ref, ref_opt)
         assert stats["losses/critic"].item() == pytest.approx(c_ref, rel=1e-5)
         if a_ref is not None:
             assert stats["losses/actor"].item() == pytest.approx(a_ref, rel=1e-5)
-    for net_a, net_b in zip(ours, ref):
+    for net_a, net_b in zip(ours.values(), ref):
         for p, q in zip(net_a.parameters(), net_b.parameters()):
             assert torch.allclose(p, q, atol=1e-6)
 
@@ -186,17 +193,18 @@ def test_gp_adds_lambda_times_penalty_to_critic_step():
                          "--gp-every", "1", "--no-cr"])
     T.resolve_preset(args, "Hopper-v5")
     nets, _ = make_nets()
-    critic0 = copy.deepcopy(nets[1])
-    sgd = (torch.optim.SGD(nets[0].parameters(), lr=0.0), torch.optim.SGD(nets[1].parameters(), lr=1.0))
+    critic0 = copy.deepcopy(nets["critic"])
+    sgd = {"actor": torch.optim.SGD(nets["actor"].parameters(), lr=0.0),
+           "critic": torch.optim.SGD(nets["critic"].parameters(), lr=1.0)}
     batch = (torch.randn(16, 5), torch.rand(16, 3) * 2 - 1, torch.randn(16), torch.randn(16, 5), torch.ones(16))
     torch.manual_seed(7)
-    T.update(1, batch, nets, sgd, args, 1.0, {})
+    T.update(1, batch, nets, sgd, args, 1.0)
     torch.manual_seed(7)
-    y = T.td3_target(nets[3], nets[2], batch[2], batch[3], batch[4], 0.99, 0.2, 0.5, 1.0)
+    y = T.td3_target(nets["critic_t"], nets["actor_t"], batch[2], batch[3], batch[4], 0.99, 0.2, 0.5, 1.0)
     q1, q2 = critic0(batch[0], batch[1])
     gp, _ = T.gradient_penalty(critic0, batch[0], batch[1], 0.0)
     (F.mse_loss(q1, y) + F.mse_loss(q2, y) + 3 * gp).backward()
-    for p_new, p_old in zip(nets[1].parameters(), critic0.parameters()):
+    for p_new, p_old in zip(nets["critic"].parameters(), critic0.parameters()):
         assert torch.allclose(p_new, p_old.detach() - p_old.grad, atol=1e-5)
 
 
@@ -318,8 +326,9 @@ def bad(tmp_path, dataset, *flags, match):
     (["--batch-size", "0"], "batch-size"), (["--tau", "2"], "tau"), (["--gp-lambda", "-1"], "gp-lambda"),
     (["--discount", "1"], "discount"), (["--top-percent", "0"], "top-percent"), (["--gp-every", "0"], "gp-every"),
     (["--alpha", "nan"], "alpha"), (["--eval-episodes", "0"], "eval-episodes"),
-    (["--env-id", "NoSuchEnv-v9"], "cannot make env"),
-    (["--env-id", "Walker2d-v5"], "dim"),
+    (["--env-id", "NoSuchEnv-v9", "--allow-env-mismatch"], "cannot make env"),
+    (["--env-id", "Walker2d-v5"], "recorded in Hopper-v5 but --env-id is Walker2d-v5"),
+    (["--env-id", "Walker2d-v5", "--allow-env-mismatch"], "dim"),
 ])
 def test_bad_flags(tmp_path, dataset, flags, match):
     bad(tmp_path, dataset, *flags, match=match)
@@ -397,8 +406,7 @@ def test_closed_form_gp_gives_same_losses_over_100_updates():
         for it in range(1, 101):
             batch = (torch.randn(64, 11, generator=g), torch.rand(64, 3, generator=g) * 2 - 1,
                      torch.randn(64, generator=g), torch.randn(64, 11, generator=g), torch.ones(64))
-            stats = {}
-            T.update(it, batch, nets, opts, args, 1.0, stats)
+            stats = T.update(it, batch, nets, opts, args, 1.0)
             out.append([stats[k].item() for k in ("losses/critic", "losses/gp", "losses/actor") if k in stats])
         losses.append(out)
     assert any(len(row) == 3 for row in losses[0]) and losses[0][-1][0] > 0
@@ -421,3 +429,77 @@ def test_resume_with_more_updates_extends_a_finished_run(dataset, tmp_path):
     assert T.main(["--resume", short, "--total-updates", "100"]) == 0
     assert open(os.path.join(full, "progress.csv")).read() == open(os.path.join(short, "progress.csv")).read()
     assert json.load(open(os.path.join(short, "config.json")))["total_updates"] == 100
+
+
+# ---------------------------------------------------------------- the newcomer's path
+def test_ctrl_c_saves_a_checkpoint_and_the_resumed_run_equals_an_uninterrupted_one(dataset, tmp_path, monkeypatch):
+    """SIGINT during update 30 (no --save-every checkpoint yet): the update finishes, checkpoint.pt
+    is written, main() returns 130; --resume then gives the uninterrupted run's progress.csv."""
+    import signal
+    flags = ["--total-updates", "60", "--eval-every", "20", "--save-every", "0", "--seed", "5"]
+    full = run(dataset, tmp_path, "full", *flags)
+    update, calls, before = T.update, [], signal.getsignal(signal.SIGINT)
+
+    def interrupted(it, *args, **kwargs):
+        calls.append(it)
+        if it == 30:
+            signal.raise_signal(signal.SIGINT)  # what Ctrl-C sends; the handler only sets a flag
+        return update(it, *args, **kwargs)
+    monkeypatch.setattr(T, "update", interrupted)
+    cut = str(tmp_path / "cut")
+    assert T.main(["--dataset", dataset, "--runs-dir", str(tmp_path), "--run-name", "cut", *FAST, *flags]) == 130
+    assert calls[-1] == 30 and torch.load(os.path.join(cut, "checkpoint.pt"), weights_only=True)["step"] == 30
+    assert signal.getsignal(signal.SIGINT) is before  # handlers restored
+    monkeypatch.setattr(T, "update", update)
+    assert T.main(["--resume", cut]) == 0
+    assert open(os.path.join(full, "progress.csv")).read() == open(os.path.join(cut, "progress.csv")).read()
+
+
+def test_cli_ctrl_c_prints_one_line_and_exits_130(dataset, tmp_path):
+    """The script as a user runs it: SIGINT once its first evaluation line is out (a condition, not a
+    time), then one line naming the resume command, exit code 130, no traceback."""
+    import signal
+    cmd = [sys.executable, os.path.join(ROOT, "td3bc_pp.py"), "--dataset", dataset, "--runs-dir", str(tmp_path),
+           "--run-name", "r", *FAST, "--total-updates", "1000000", "--eval-every", "10"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stdout:  # blocks until the run prints; no clock involved
+        if line.startswith("update"):
+            break
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate()
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "Traceback" not in out
+    assert f"checkpoint saved; continue with: python td3bc_pp.py --resume {tmp_path / 'r'}" in out
+    assert os.path.isfile(tmp_path / "r" / "checkpoint.pt")
+
+
+def test_run_folder_without_checkpoint_restarts_in_place_with_overwrite(dataset, tmp_path):
+    base = ["--dataset", dataset, "--runs-dir", str(tmp_path), "--run-name", "x", *FAST, "--total-updates", "10",
+            "--eval-every", "10"]
+    assert T.main(base + ["--save-every", "0"]) == 0  # a run folder with config.json but no checkpoint.pt
+    with pytest.raises(T.UsageError, match="no checkpoint to resume: start it again in place with --overwrite"):
+        T.main(base)
+    with pytest.raises(T.UsageError, match="has no checkpoint.pt .* --overwrite"):
+        T.main(["--resume", str(tmp_path / "x")])
+    assert T.main(base + ["--overwrite"]) == 0
+    assert read_csv(str(tmp_path / "x" / "progress.csv"))[0]["step"] == "10"
+    with pytest.raises(T.UsageError, match="continue it with --resume"):
+        T.main(base)
+    (tmp_path / "plain").mkdir()  # not a run folder: --overwrite must not delete it
+    with pytest.raises(T.UsageError, match="not a run folder"):
+        T.main(base[:4] + ["--run-name", "plain", "--overwrite"])
+    assert (tmp_path / "plain").is_dir()
+
+
+def test_other_env_needs_a_flag_and_scores_with_its_own_reference(tmp_path):
+    """Walker2d data evaluated in HalfCheetah-v5 (same 17/6 dims): refused without the flag; with it
+    the normalised score uses D4RL's HalfCheetah reference scores, not the dataset's Walker2d ones."""
+    data = str(write_dataset(tmp_path / "w.npz", env_id="Walker2d-v5", n=400, ref=(1.629008, 4592.3)))
+    base = ["--dataset", data, "--runs-dir", str(tmp_path), *FAST, "--total-updates", "4", "--eval-every", "4",
+            "--env-id", "HalfCheetah-v5"]
+    with pytest.raises(T.UsageError, match="recorded in Walker2d-v5 but --env-id is HalfCheetah-v5"):
+        T.main(base + ["--run-name", "a"])
+    assert T.main(base + ["--run-name", "b", "--allow-env-mismatch"]) == 0
+    row = read_csv(str(tmp_path / "b" / "progress.csv"))[0]
+    expected = 100 * (float(row["eval/return"]) + 280.178953) / (12135.0 + 280.178953)
+    assert float(row["eval/normalized_score"]) == pytest.approx(expected)
