@@ -241,12 +241,14 @@ def run_tests(workdir, files, timeout):
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("-k", default=None, help="only mutations whose description or file contains this (case-insensitive)")
+    p.add_argument("-k", default=None, help="only mutations whose description or file contains this (case-insensitive; "
+                                            "several alternatives separated by |)")
     p.add_argument("--with-existing", action="store_true", help="also run tests/test_td3bc_pp.py or test_bear_pp.py")
     p.add_argument("--list", action="store_true", help="list the mutations and exit")
     p.add_argument("--timeout", type=int, default=900, help="seconds per pytest run")
     args = p.parse_args()
-    chosen = [m for m in MUTATIONS if args.k is None or args.k.lower() in (m[0] + " " + m[3]).lower()]
+    keys = None if args.k is None else args.k.lower().split("|")
+    chosen = [m for m in MUTATIONS if keys is None or any(k in (m[0] + " " + m[3]).lower() for k in keys)]
     if args.list:
         for i, (file, old, new, desc) in enumerate(chosen, 1):
             print(f"{i:3d} {file:12s} {desc}\n      - {old!r}\n      + {new!r}")

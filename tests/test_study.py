@@ -6,8 +6,10 @@ are computed by hand from the hand-written progress.csv values, not by calling t
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import mujoco
 import numpy as np
@@ -29,9 +31,27 @@ def flag(cmd, name):
     return cmd[cmd.index(name) + 1]
 
 
-def run_cli(script, *args, timeout=120):
+# Only against hanging for ever: no test waits for a fixed time or asserts on the clock; each waits
+# for a condition (a process's exit, a file appearing) and SAFETY only ends a wait that never would.
+SAFETY = 600
+
+
+def run_cli(script, *args):
     return subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", script), *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=ROOT)
+                          text=True, timeout=SAFETY, cwd=ROOT)
+
+
+def wait_for(condition, proc, what):
+    """Wait until condition() holds (checked every 0.2 s); fail if proc ends first or after SAFETY s."""
+    deadline = time.monotonic() + SAFETY
+    while not condition():
+        if proc.poll() is not None:
+            out = proc.stdout.read() if proc.stdout else ""
+            pytest.fail(f"the process ended (exit {proc.returncode}) before {what}:\n{out}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"no {what} after {SAFETY} s")
+        time.sleep(0.2)
 
 
 # ---------------------------------------------------------------- grid and commands
@@ -219,7 +239,7 @@ def test_study_runs_end_to_end(tiny_study):
         got = (cfg["algo"], cfg["total_updates"], cfg["eval_every"], cfg["threads"], cfg["seed"])
         assert got == (algo, 20, 10, 1, 0)
         assert [r["step"] for r in RR.read_progress(str(run / "progress.csv"))] == [10, 20]
-        assert "done in" in (out / "logs" / f"{name}.log").read_text()
+        assert f"{run}/policy.pt" in (out / "logs" / f"{name}.log").read_text()  # the trainer's last line
     m = json.loads((out / "study.json").read_text())
     assert m["scale"] == {"updates": 20, "eval_every": 10, "eval_episodes": 1, "save_every": 10,
                           "dataset_size": 1_000_000}
@@ -280,8 +300,7 @@ def test_report_of_the_tiny_study(tiny_study):
         cells.append(f"{m:.1f} ± {abs(s[0] - s[1]) / 2:.1f}")
     assert f"| hopper | ER5 | {cells[0]} | {cells[1]} |" in md
     assert "| Task | Setting | TD3+BC | TD3BC++ |" in md
-    assert "20 updates per run" in md and "- CPU: " in md
-    assert "--run-name td3bc__hopper-ER5__s0" in md  # the commands, from the manifest
+    assert "| TD3+BC | 1 |" in md and "| TD3BC++ | 1 |" in md  # measured speed, from study.json
 
 
 def test_failed_run_is_reported(tmp_path):
@@ -293,6 +312,7 @@ def test_failed_run_is_reported(tmp_path):
     log = out / "logs" / "bc__hopper-ER5__s0.log"
     assert f"FAILED bc__hopper-ER5__s0: exit 2; log {log}" in res.stdout
     assert "error: cannot read" in log.read_text()
+    assert "\n    error: cannot read" in res.stdout  # the failed run's last line, under its FAILED line
     assert json.loads((out / "study.json").read_text())["runs"][0]["status"] == "failed"
 
 
@@ -310,8 +330,7 @@ def test_export_is_a_small_study_the_report_reads(tiny_study, tmp_path):
     b, _, _ = RR.build_report(str(dest), plots=False, md_path=str(tmp_path / "b.md"))
     table_of = lambda md: md.split("## Table 1", 1)[1].split("## Figures", 1)[0]  # noqa: E731
     assert table_of(a) == table_of(b)
-    timing = [ln for ln in b.splitlines() if "finished run(s)" in ln]  # found inside the moved folder
-    assert len(timing) == 2, b
+    assert "| TD3+BC | 1 |" in b  # the wall clocks, found inside the moved folder
     again = run_cli("report.py", str(out), "--export", str(dest))
     assert again.returncode == 2 and "exists and is not empty" in again.stderr and len(again.stderr.splitlines()) == 1
     assert not list((tmp_path / "committed").glob("*.tmp"))
@@ -339,10 +358,10 @@ def test_report_over_several_studies(tmp_path):
     mean = sum(pooled) / 6
     std = (sum((v - mean) ** 2 for v in pooled) / 6) ** 0.5
     t1 = section_rows(md, "Table 1")
-    assert t1[("walker2d", "ER5")] == [f"{mean:.1f} ± {std:.1f}", "—"]
-    assert t1[("walker2d", "ER7")] == ["—", "65.0 ± 5.0"]
+    assert t1[("walker2d", "ER5")] == [f"{mean:.1f} ± {std:.1f}", "—", "—"]  # the last column: the expert
+    assert t1[("walker2d", "ER7")] == ["—", "65.0 ± 5.0", "—"]
+    assert t1[("walker2d", "ER7, paper")] == ["19.6 ± 23.0", "100.2 ± 9.0", ""]  # the paper's Table 1
     assert section_rows(md, "Runs found")[("walker2d", "ER5")][0] == "2 · 3k–5k"  # seed 1 has 3 evaluations
-    assert f"**{a}**" in md and f"**{b}**" in md  # the per-study sections say which folder they are about
     write_run(tmp_path / "c", "td3bc__walker2d-ER5__s0", [1, 2])
     with pytest.raises(RP.UsageError, match="is in both"):
         RR.build_report([str(a), str(tmp_path / "c")], plots=False)
@@ -403,23 +422,27 @@ def section_rows(md, heading):
 
 def test_report_table_by_hand(hand_study):
     md, _, notes = RR.build_report(str(hand_study), final_evals=3, plots=False, expert_scores={"walker2d": 100.0})
-    assert "| Task | Setting | TD3+BC | TD3BC++ | BEAR-QL |" in md
+    assert "| Task | Setting | TD3+BC | TD3BC++ | BEAR-QL | Expert |" in md
     t1 = section_rows(md, "Table 1")
     # TD3+BC ER5, final 3 of each seed: {10, 20, 30} and {30, 10, 20} -> mean 20, std sqrt(400/6) = 8.165
     # TD3BC++ ER5, one seed: {90, 95, 100} -> 95, sqrt(50/3) = 4.08; TD3+BC ER7 has 2 < 3 evals: {10, 12} -> 11, 1
-    assert t1[("walker2d", "ER5")] == ["20.0 ± 8.2", "95.0 ± 4.1", "—"]
-    assert t1[("walker2d", "ER7")] == ["11.0 ± 1.0", "—", "—"]
-    assert list(t1) == [("walker2d", "ER5"), ("walker2d", "ER7")]
+    assert t1[("walker2d", "ER5")] == ["20.0 ± 8.2", "95.0 ± 4.1", "—", "100.0"]
+    assert t1[("walker2d", "ER7")] == ["11.0 ± 1.0", "—", "—", "100.0"]
+    assert t1[("walker2d", "ER5, paper")] == ["8.6 ± 16.3", "104.4 ± 5.2", "5.2 ± 5.5", ""]
+    assert list(t1) == [("walker2d", "ER5"), ("walker2d", "ER5, paper"), ("walker2d", "ER7"), ("walker2d", "ER7, paper")]
     # peak of the seed mean: TD3+BC ER5 (25, 75, 20, 15, 25) -> 75 at update 2000
     assert section_rows(md, "Peak score")[("walker2d", "ER5")] == ["75.0 @ 2k", "100.0 @ 5k", "—"]
     assert section_rows(md, "Runs found")[("walker2d", "ER5")] == ["2 · 5k", "1 · 5k (1 unfinished)",
                                                                     "0 · 0 (1 unfinished)"]
     verdict = [ln for ln in md.splitlines() if ln.startswith("- **walker2d ER5**")][0]
-    assert "TD3+BC final 20.0 ± 8.2 vs. peak 75.0 at update 2k: final = 27 % of peak → **collapse**" in verdict
+    # seed mean (25, 75, 20, 15, 25): three evaluations after the peak, the last two (15, 25) below 37.5
+    assert ("TD3+BC final 20.0 ± 8.2, peak 75.0 at update 2k: last two evaluations 15.0, 25.0, both below 50 % "
+            "of the peak → **collapse**") in verdict
     assert "TD3BC++ final 95.0 ± 4.1: 5.0 points below the expert score 100.0" in verdict
     assert "→ **within 10 points of it**; 75.0 points **above** TD3+BC" in verdict
     verdict7 = [ln for ln in md.splitlines() if ln.startswith("- **walker2d ER7**")][0]
-    assert "final = 92 % of peak → no collapse" in verdict7 and "TD3BC++: no evaluations" in verdict7
+    assert "peak 12.0 at update 2k: no collapse (the peak is among the last two evaluations" in verdict7
+    assert "TD3BC++: no evaluations" in verdict7
     assert any("scratch" in n for n in notes)
     # default K = 10: all five evaluations of both seeds, sum 320 -> 32.0, population std sqrt(516) = 22.7
     md10, _, _ = RR.build_report(str(hand_study), plots=False)
@@ -468,7 +491,7 @@ def test_report_preamble(hand_study, tmp_path):
     pre.write_text("# Results\n\nWhat we saw.\n")
     res = run_cli("report.py", str(hand_study), "--no-plots", "--preamble", str(pre), "--md", str(md_path))
     assert res.returncode == 0, res.stderr
-    assert md_path.read_text().startswith("# Results\n\nWhat we saw.\n\n---\n\n# Study report")
+    assert md_path.read_text().startswith("# Results\n\nWhat we saw.\n\nWritten by `")
     # The report names the whole command that wrote it, so the page can be regenerated as it is.
     assert (f"Written by `python benchmarks/report.py {hand_study} --no-plots --preamble {pre} --md {md_path}`"
             in md_path.read_text())
@@ -492,27 +515,22 @@ def test_expert_score_from_dataset_episodes(tmp_path):
 
 def test_expert_score_from_policy_file(tmp_path):
     torch = pytest.importorskip("torch")
-    torch.save({"format": "policy-v1", "eval_normalized": 97.5}, tmp_path / "expert.pt")
+    # the picking score (eval_normalized, eval_pick) is never the reference; eval_heldout is
+    pick = {"normalized": 97.5, "return_mean": 1.0, "return_std": 0.0, "episodes": 10, "seeds": [1, 10]}
+    torch.save({"format": "policy-v1", "eval_normalized": 97.5, "eval_pick": pick}, tmp_path / "expert.pt")
     cfg = {"dataset_metadata": {"sources": [{"role": "expert", "spec": f"policy:{tmp_path / 'expert.pt'}"}]}}
     run = RR.RunData("td3bc__walker2d-ER5__s0", "td3bc", "walker2d", "ER5", 0, str(tmp_path), [], cfg, True)
-    score, where = RR.expert_reference("walker2d", [run], {})
-    assert score == 97.5 and "expert.pt" in where
-    assert RR.expert_reference("walker2d", [run], {"walker2d": 90.0}) == (90.0, "given with --expert-score")
+    assert RR.expert_reference("walker2d", [run], {})["score"] is None
+    held = dict(pick, normalized=93.25, episodes=50, seeds=[20000, 20049])
+    torch.save({"format": "policy-v1", "eval_normalized": 97.5, "eval_pick": pick, "eval_heldout": held},
+               tmp_path / "expert.pt")
+    ref = RR.expert_reference("walker2d", [run], {})
+    assert ref["score"] == 93.25 and "held-out evaluation, 50 episodes" in ref["label"] and "expert.pt" in ref["label"]
+    ref = RR.expert_reference("walker2d", [run], {"walker2d": 90.0})
+    assert (ref["score"], ref["label"]) == (90.0, "given with --expert-score")
 
 
 # ---------------------------------------------------------------- one study at a time, scale changes, Ctrl-C
-def test_lock_refuses_a_second_runner(tmp_path):
-    lock = RP.take_lock(str(tmp_path))
-    with pytest.raises(RP.UsageError, match=f"pid {os.getpid()}"):
-        RP.take_lock(str(tmp_path))
-    os.remove(lock)
-    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    with open(lock, "w") as f:  # a lock left by a process that no longer exists is taken over
-        f.write(gone.stdout.strip())
-    assert RP.take_lock(str(tmp_path)) == lock
-    assert open(lock).read() == str(os.getpid())
-
-
 def test_dry_run_warns_about_a_run_made_at_another_scale(tmp_path, capsys):
     data = write_dataset(tmp_path / "tiny.npz", n=50)
     run = tmp_path / "study" / "runs" / "bc__hopper-ER5__s0"
@@ -525,29 +543,166 @@ def test_dry_run_warns_about_a_run_made_at_another_scale(tmp_path, capsys):
         in capsys.readouterr().out
 
 
-def test_ctrl_c_stops_the_children(tmp_path):
-    import signal
-    import time
+def test_dry_run_prints_the_cost_estimate(tmp_path):
+    data = write_dataset(tmp_path / "tiny.npz", n=50)
+    res = run_cli("reproduce.py", "--dry-run", "--variants", "TD3BC++", "BEAR-QL", "--seeds", "0", "1",
+                  "--dataset-file", f"hopper:ER5={data}", "--updates", "360000", "--jobs", "2", "--out", str(tmp_path / "s"))
+    assert res.returncode == 0, res.stderr
+    # by hand from the measured speeds stated in reproduce.py: 2 x 360k / 52 + 2 x 360k / 16 updates/s
+    hours = (2 * 360_000 / RP.MEASURED_UPDATES_PER_S["td3bc_pp"] + 2 * 360_000 / RP.MEASURED_UPDATES_PER_S["bear_ql"]) / 3600
+    assert f"estimate: ≈ {hours:.1f} CPU-hours of training (≈ {hours / 2:.1f} h with --jobs 2)" in res.stdout
+    assert "1 job(s)" in run_cli("reproduce.py", "--dry-run", "--dataset-file", f"hopper:ER5={data}",
+                                 "--out", str(tmp_path / "s")).stdout  # --jobs defaults to 1
+
+
+def start_study(args):
+    return subprocess.Popen([sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+
+
+def interrupt_and_check(tmp_path, backend):
+    """Start a long run, wait for its first checkpoint, send SIGINT to reproduce.py: it must pass the
+    signal to the trainer, wait for it, record the run as interrupted and exit 130; the next call resumes it."""
     data = write_dataset(tmp_path / "hopper.npz", n=600)
     out = tmp_path / "study"
-    args = [sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), "--variants", "TD3+BC", "--seeds", "0",
-            "--dataset-file", f"hopper:ER5={data}", "--updates", "100000", "--eval-every", "50000", "--eval-episodes",
-            "1", "--save-every", "10", "--extra=--batch-size 32 --diag-size 20", "--out", str(out)]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    args = ["--variants", "TD3+BC", "--seeds", "0", "--dataset-file", f"hopper:ER5={data}", "--updates", "10000000",
+            "--eval-every", "5000000", "--eval-episodes", "1", "--save-every", "10",
+            "--extra=--batch-size 32 --diag-size 20", "--out", str(out), *backend]
+    proc = start_study(args)
     ckpt = out / "runs" / "td3bc__hopper-ER5__s0" / "checkpoint.pt"
-    deadline = time.time() + 45
-    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    assert ckpt.exists(), "no checkpoint within 45 s"
+    wait_for(ckpt.exists, proc, "checkpoint.pt")
     proc.send_signal(signal.SIGINT)
-    text, _ = proc.communicate(timeout=60)
+    text, _ = proc.communicate(timeout=SAFETY)
     assert proc.returncode == 130, text
     assert "interrupted: run the same command again to resume" in text
     log = (out / "logs" / "td3bc__hopper-ER5__s0.log").read_text()
     child = int(log.split("=== pid ", 1)[1].split()[0])
-    assert "stopped by reproduce.py (interrupted)" in log
     assert not os.path.exists(f"/proc/{child}"), "the training process outlived the runner"
     assert json.loads((out / "study.json").read_text())["runs"][0]["status"] == "interrupted"
-    assert not (out / ".lock").exists()
-    res = run_cli("reproduce.py", *args[2:], "--dry-run")
+    res = run_cli("reproduce.py", *args, "--dry-run")
     assert f"[resume] td3bc__hopper-ER5__s0: python td3bc_pp.py --resume {ckpt.parent}" in res.stdout
+
+
+def test_ctrl_c_stops_the_children(tmp_path):
+    interrupt_and_check(tmp_path, [])
+
+
+def _need_ray():
+    pytest.importorskip("ray", reason="the Ray backend needs `pip install ray` (requirements-extra.txt)")
+
+
+def test_ray_gives_the_local_pool_files_and_resumes(tiny_study, tmp_path):
+    # The same 2-run grid on a local Ray (2 CPUs) as on the local pool (tiny_study) gives the same files;
+    # one of its runs starts as a copy of the local run stopped after its last checkpoint (no policy.pt),
+    # so the same call shows that Ray resumes from the run folder as the local pool does.
+    _need_ray()
+    local, args, res = tiny_study
+    assert res.returncode == 0
+    out = tmp_path / "ray-study"
+    resumed = out / "runs" / "td3bc__hopper-ER5__s0"
+    shutil.copytree(local / "runs" / "td3bc__hopper-ER5__s0", resumed)
+    os.remove(resumed / "policy.pt")
+    args = [a if a != str(local) else str(out) for a in args] + ["--ray", "auto"]
+    got = run_cli("reproduce.py", *args)
+    assert got.returncode == 0, got.stdout + got.stderr
+    assert "1 to resume" in got.stdout and "1 to start" in got.stdout and "Ray: 2 CPU(s)" in got.stdout
+    assert "2 finished" in got.stdout
+    assert f"python td3bc_pp.py --resume {resumed}" in (out / "logs" / "td3bc__hopper-ER5__s0.log").read_text()
+    for name in ("td3bc__hopper-ER5__s0", "td3bc_pp__hopper-ER5__s0"):
+        assert (out / "runs" / name / "policy.pt").exists()
+        assert (out / "runs" / name / "progress.csv").read_bytes() == (local / "runs" / name / "progress.csv").read_bytes()
+        with np.load(out / "runs" / name / "q_values.npz") as a, np.load(local / "runs" / name / "q_values.npz") as b:
+            assert all(np.array_equal(a[k], b[k]) for k in b.files)
+    assert json.loads((out / "study.json").read_text())["backend"] == "ray auto"
+
+
+def test_ray_ctrl_c_stops_the_children(tmp_path):
+    _need_ray()
+    interrupt_and_check(tmp_path, ["--ray", "auto"])
+
+
+# ---------------------------------------------------------------- report: plain run folders, the rule, labels
+def test_report_reads_plain_run_folders(tmp_path):
+    runs = tmp_path / "runs"
+    for i, (algo, seed, scores) in enumerate((("TD3+BC", 0, [20, 80, 10]), ("TD3BC++", 0, [50, 90, 95]),
+                                              ("TD3+BC", 1, [40, 60, 20]), ("%BC", 0, [1, 2]))):
+        run = runs / ("nested" if i == 2 else "") / f"expert-random-50__run{i}"  # found at any depth
+        run.mkdir(parents=True)
+        cfg = {"algo": algo, "seed": seed, "dataset_metadata": {"task": "walker2d", "ratio": 0.5,
+                                                                 "setting": "expert-random-50"}}
+        (run / "config.json").write_text(json.dumps(cfg))
+        # the string column eval/episode_returns (space-separated returns) is read as no number
+        (run / "progress.csv").write_text("step,eval/normalized_score,eval/episode_returns\n"
+                                          + "".join(f"{1000 * (j + 1)},{v},{v} {v}\n" for j, v in enumerate(scores)))
+    res = run_cli("report.py", str(runs), "--no-plots", "--md", str(tmp_path / "r.md"))
+    assert res.returncode == 0, res.stderr
+    t1 = section_rows((tmp_path / "r.md").read_text(), "Table 1")
+    vals = [20, 80, 10, 40, 60, 20]
+    mean = sum(vals) / 6
+    std = (sum((v - mean) ** 2 for v in vals) / 6) ** 0.5
+    assert t1[("walker2d", "ER5")][:2] == [f"{mean:.1f} ± {std:.1f}", "78.3 ± 20.1"]  # {50, 90, 95}: population std 20.1
+    assert "ignored run folder" in res.stderr and "'%BC' is no Table 1 variant" in res.stderr
+    one = run_cli("report.py", str(runs / "expert-random-50__run1"), "--no-plots", "--md", str(tmp_path / "one.md"))
+    assert one.returncode == 0 and "| walker2d | ER5 | 78.3 ± 20.1 |" in (tmp_path / "one.md").read_text()
+
+
+def test_report_refuses_a_folder_without_runs(tmp_path):
+    (tmp_path / "empty" / "sub").mkdir(parents=True)
+    res = run_cli("report.py", str(tmp_path / "empty"), "--no-plots")
+    assert res.returncode == 2 and res.stderr.startswith("error: no runs in") and len(res.stderr.splitlines()) == 1
+    assert not (tmp_path / "empty" / "report.md").exists()
+
+
+def test_a_rising_curve_is_no_collapse(tmp_path):
+    write_run(tmp_path / "s", "td3bc__walker2d-ER5__s0", [-0.3, 11.9])
+    write_run(tmp_path / "s", "td3bc__walker2d-ER7__s0", [50, 60, 20, 40])  # the last two: not both below 30
+    write_run(tmp_path / "s", "td3bc__walker2d-ER3__s0", [50, 60, 20])  # one evaluation after the peak
+    md, _, _ = RR.build_report(str(tmp_path / "s"), plots=False)
+    lines = {ln.split("**")[1]: ln for ln in md.splitlines() if ln.startswith("- **")}
+    assert "collapse**" not in lines["walker2d ER5"] and "the peak is among the last two evaluations" in lines["walker2d ER5"]
+    assert "last two evaluations 20.0, 40.0, not both below 50 % of the peak → no collapse" in lines["walker2d ER7"]
+    assert "collapse**" not in lines["walker2d ER3"]
+    assert RR.COLLAPSE_RULE in md
+
+
+def test_plot_labels(tmp_path):
+    pytest.importorskip("matplotlib")
+    import plots as P
+    assert (P.seeds_label(1), P.seeds_label(3)) == ("1 seed", "3 seeds")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+    fig, ax = plt.subplots()
+    ax.plot([0, 1000, 1200, 2000, 150000], [1.3, 2, 3, 6, 9])
+    P._updates_axis(ax, FuncFormatter)
+    P._log_axis(ax, LogLocator, FuncFormatter, NullFormatter)
+    fig.canvas.draw()
+    fmt = ax.xaxis.get_major_formatter()
+    assert [fmt(x, 0) for x in (0, 1000, 1200, 2000, 150000)] == ["0", "1k", "1.2k", "2k", "150k"]
+    lo, hi = ax.get_ylim()
+    labelled = [t for t in ax.yaxis.get_majorticklocs() if lo <= t <= hi]
+    assert len(labelled) >= 3, labelled  # a curve within one decade still gets several labelled ticks
+    plt.close(fig)
+
+
+def test_a_dataset_is_built_once_for_the_runs_that_share_it(tmp_path):
+    # Two runs start together (--jobs 2) on a dataset that does not exist yet: one builds it (a file
+    # lock), the other waits for it and uses it.
+    out, data = tmp_path / "study", tmp_path / "data"
+    res = run_cli("reproduce.py", "--variants", "BC", "--datasets", "hopper:ER5", "--dataset-size", "200",
+                  "--data-dir", str(data), "--jobs", "2", *TINY, "--seeds", "0", "1", "--out", str(out))
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "2 finished" in res.stdout and (data / "hopper-ER5-200.npz").exists()
+    log = (out / "logs" / "build__hopper-ER5.log").read_text()
+    assert log.count("make_contaminated.py --paper hopper ER5 --local --size 200") == 1
+    assert json.loads((out / "study.json").read_text())["datasets"][0]["build_status"] == "ok"
+
+
+def test_an_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path):
+    _need_ray()
+    data = write_dataset(tmp_path / "tiny.npz", n=50)
+    res = run_cli("reproduce.py", "--ray", "127.0.0.1:1", "--dataset-file", f"hopper:ER5={data}", "--variants", "BC",
+                  "--out", str(tmp_path / "study"))
+    assert res.returncode == 2 and res.stderr.startswith("error: cannot reach a Ray cluster at 127.0.0.1:1")
+    assert len(res.stderr.splitlines()) == 1 and not (tmp_path / "study").exists()
