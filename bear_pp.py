@@ -907,6 +907,9 @@ def cli():
     except KeyboardInterrupt:
         print("stopped at once; the run folder keeps its last checkpoint (continue with --resume)", file=sys.stderr)
         sys.exit(130)
+    except BrokenPipeError:  # stdout was closed (piped into head, say): the run's files are written already
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(1)
 # ---- end shared -------------------------------------------------------------------------------
 
 

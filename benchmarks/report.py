@@ -168,8 +168,9 @@ def load_folders(folders):
         out.append((folder, read_json(os.path.join(folder, "study.json"))))
         runs += found
     if not runs:
-        raise R.UsageError(f"no runs in {' '.join(R.cmd_path(f) for f, _ in out)}: pass a reproduce.py --out folder or "
-                           f"folders of trainer runs (config.json + progress.csv from td3bc_pp.py or bear_pp.py)")
+        ignored = f" ({len(notes)} ignored, e.g. {notes[0]})" if notes else ""
+        raise R.UsageError(f"no runs in {' '.join(R.cmd_path(f) for f, _ in out)}{ignored}: pass a reproduce.py --out "
+                           f"folder or folders of trainer runs (config.json + progress.csv from td3bc_pp.py or bear_pp.py)")
     return out, runs, notes
 
 
