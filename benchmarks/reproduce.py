@@ -438,7 +438,16 @@ def connect_ray(address, n_local):
     except ConnectionError:
         if address != "auto":
             raise UsageError(f"cannot reach a Ray cluster at {address}; start one (ray start --head) or pass --ray auto")
-        ray.init(num_cpus=n_local, include_dashboard=False, log_to_driver=False)
+        for attempt in (1, 2):  # a local start can miss Ray's own startup deadlines on a loaded machine
+            try:
+                ray.init(num_cpus=n_local, include_dashboard=False, log_to_driver=False)
+                break
+            except Exception as e:
+                ray.shutdown()
+                if attempt == 2:
+                    raise UsageError(f"could not start a local Ray ({type(e).__name__}: {str(e)[:200]}); "
+                                     f"run without --ray, or start one with ray start --head")
+                print("note: starting a local Ray failed (a loaded machine?); trying once more", file=sys.stderr)
     print(f"Ray: {ray.cluster_resources().get('CPU', 0):.0f} CPU(s)", flush=True)
     return ray
 
@@ -671,13 +680,15 @@ def main(argv=None):
               + (f"  ({res['wall_s']:.0f} s, exit {res['returncode']})" if "wall_s" in res else ""), flush=True)
 
     t0 = time.time()
-    old = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the grid as Ctrl-C does
+    # SIGTERM stops the grid as Ctrl-C does; Ctrl-C works even where a shell started us with SIGINT ignored
+    old = {sig: signal.signal(sig, signal.default_int_handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         if jobs:
             print(f"running {len(jobs)} run(s) ...", flush=True)
         interrupted = bool(jobs) and (ray_pool(ray, jobs, on_done) if ray else local_pool(jobs, args.jobs, on_done))
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
         write_json(path, manifest(args, argv, scale, datasets, runs, records, previous))
     counts = {}
     for r in records.values():

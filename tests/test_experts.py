@@ -209,6 +209,7 @@ def test_ctrl_c_checkpoints_and_resume_continues_exactly(tmp_path, monkeypatch, 
     # periodic checkpoints): the step finishes, a checkpoint is written, one line says how to continue,
     # exit 130. Resuming gives the same networks and evaluations as a run never interrupted.
     import train_expert as T
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN under a background shell
     T.main([*TINY, "--total-steps", "200", "--run-dir", str(tmp_path / "a")])
     capsys.readouterr()
     evaluate, calls = T.evaluate, []
@@ -229,7 +230,7 @@ def test_ctrl_c_checkpoints_and_resume_continues_exactly(tmp_path, monkeypatch, 
     assert err == ["interrupted at step 150; checkpoint saved; continue with: python experts/train_expert.py "
                    "--env-id Hopper-v5 --seed 0 --total-steps 200 --start-steps 100 --batch-size 32 "
                    f"--eval-every 50 --eval-episodes 1 --snapshot-every 50 --save-every 1000 --resume {run}"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers given back
+    assert signal.getsignal(signal.SIGINT) is before  # handlers given back
     ck = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=True)
     assert ck["step"] == 150 and ck["env"]["elapsed_steps"] > 0  # an episode in progress
     monkeypatch.setattr(T, "evaluate", evaluate)
