@@ -314,8 +314,11 @@ def estimate(plan, jobs, ray):
 STOPPED = (130, -signal.SIGINT, -signal.SIGTERM)  # exit codes of a trainer stopped by SIGINT/SIGTERM
 
 
-def _unblock():  # Ray workers block SIGINT; a child inherits the mask, so undo it there
+def _unblock():  # in the child before exec: Ray workers block SIGINT and a shell may have set it to ignored;
+    # a child inherits both, so undo them (a trainer then stops on SIGINT even before its own handler is set)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
 
 
 def _spawn(argv, log):
