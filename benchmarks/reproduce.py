@@ -314,11 +314,8 @@ def estimate(plan, jobs, ray):
 STOPPED = (130, -signal.SIGINT, -signal.SIGTERM)  # exit codes of a trainer stopped by SIGINT/SIGTERM
 
 
-def _unblock():  # in the child before exec: Ray workers block SIGINT and a shell may have set it to ignored;
-    # a child inherits both, so undo them (a trainer then stops on SIGINT even before its own handler is set)
+def _unblock():  # Ray workers block SIGINT; a child inherits the mask, so undo it there
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, signal.SIG_DFL)
 
 
 def _spawn(argv, log):
@@ -441,16 +438,7 @@ def connect_ray(address, n_local):
     except ConnectionError:
         if address != "auto":
             raise UsageError(f"cannot reach a Ray cluster at {address}; start one (ray start --head) or pass --ray auto")
-        for attempt in (1, 2):  # a local start can miss Ray's own startup deadlines on a loaded machine
-            try:
-                ray.init(num_cpus=n_local, include_dashboard=False, log_to_driver=False)
-                break
-            except Exception as e:
-                ray.shutdown()
-                if attempt == 2:
-                    raise UsageError(f"could not start a local Ray ({type(e).__name__}: {str(e)[:200]}); "
-                                     f"run without --ray, or start one with ray start --head")
-                print("note: starting a local Ray failed (a loaded machine?); trying once more", file=sys.stderr)
+        ray.init(num_cpus=n_local, include_dashboard=False, log_to_driver=False)
     print(f"Ray: {ray.cluster_resources().get('CPU', 0):.0f} CPU(s)", flush=True)
     return ray
 
@@ -683,15 +671,13 @@ def main(argv=None):
               + (f"  ({res['wall_s']:.0f} s, exit {res['returncode']})" if "wall_s" in res else ""), flush=True)
 
     t0 = time.time()
-    # SIGTERM stops the grid as Ctrl-C does; Ctrl-C works even where a shell started us with SIGINT ignored
-    old = {sig: signal.signal(sig, signal.default_int_handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    old = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the grid as Ctrl-C does
     try:
         if jobs:
             print(f"running {len(jobs)} run(s) ...", flush=True)
         interrupted = bool(jobs) and (ray_pool(ray, jobs, on_done) if ray else local_pool(jobs, args.jobs, on_done))
     finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
+        signal.signal(signal.SIGTERM, old)
         write_json(path, manifest(args, argv, scale, datasets, runs, records, previous))
     counts = {}
     for r in records.values():
