@@ -1,7 +1,7 @@
 """Reproduce Gao et al. (2022), Table 1 and Figures 3-6, on locally built data: plan the grid, run it.
 
 A grid of variants x datasets (TASK:SETTING) x seeds, one run of td3bc_pp.py or bear_pp.py per cell (one
-torch thread), on a local pool (--jobs at a time, default 1) or on Ray (--ray auto | HOST:PORT; each run
+torch thread), on a local pool (--jobs at a time, default 1) or on Ray (--ray auto | local | HOST:PORT; each run
 a task with num_cpus=1). The run folders are the state on both: rerunning the command skips finished
 runs, resumes checkpointed ones, restarts those without a checkpoint and extends runs to a larger
 --updates. Ctrl-C / SIGTERM passes SIGINT to the trainers (each saves a checkpoint); exit code 130.
@@ -421,20 +421,23 @@ def local_pool(jobs, n, on_done):
 
 def connect_ray(address, n_local):
     """The ray module, connected: address 'auto' = the running cluster, else a local Ray with n_local CPUs;
-    or HOST:PORT. UsageError (nothing written yet) when Ray is missing or the address is unreachable."""
+    'local' = always a new private local Ray with n_local CPUs (it never joins a cluster running on the
+    machine, which 'auto' would, even another user's); or HOST:PORT. UsageError (nothing written yet)
+    when Ray is missing or the address is unreachable."""
     try:
         import ray
     except ImportError:
         raise UsageError("--ray needs Ray: pip install ray (see requirements-extra.txt), or leave out --ray")
     host, _, port = address.rpartition(":")
-    if address != "auto" and "://" not in address:  # Ray itself retries an unreachable address for minutes
+    if address not in ("auto", "local") and "://" not in address:  # Ray itself retries an unreachable address for minutes
         try:
             socket.create_connection((host, int(port)), timeout=10).close()
         except (OSError, ValueError):
             raise UsageError(f"cannot reach a Ray cluster at {address}; start one there (ray start --head) "
                              f"or pass --ray auto")
     try:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 **({"num_cpus": n_local} if address == "local" else {}))
     except ConnectionError:
         if address != "auto":
             raise UsageError(f"cannot reach a Ray cluster at {address}; start one (ray start --head) or pass --ray auto")
@@ -565,8 +568,9 @@ def parse_args(argv=None):
     p.add_argument("--data-dir", type=str, default=os.path.join(ROOT, "data"),
                    help="where built datasets go (per node, or a shared folder)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time (local pool; the CPUs of a local Ray); default 1")
-    p.add_argument("--ray", type=str, default=None, metavar="auto|ADDRESS",
-                   help="run on Ray: 'auto' = the running cluster, else a local Ray with --jobs CPUs; or HOST:PORT")
+    p.add_argument("--ray", type=str, default=None, metavar="auto|local|ADDRESS",
+                   help="run on Ray: 'auto' = the running cluster, else a local Ray with --jobs CPUs; 'local' = "
+                        "always a new local Ray with --jobs CPUs; or HOST:PORT")
     p.add_argument("--out", type=str, default=os.path.join(ROOT, "runs", "study"), help="study folder (default runs/study)")
     p.add_argument("--gp-closed-form", action="store_true", help="pass --gp-closed-form (same GP, faster) where a trainer has it")
     p.add_argument("--preset", type=str, default=None, choices=["paper"], help="pass --preset paper (Table 6)")

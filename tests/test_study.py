@@ -556,8 +556,11 @@ def test_dry_run_prints_the_cost_estimate(tmp_path):
 
 
 def start_study(args):
+    # As from a terminal, where Ctrl-C reaches the program: SIGINT at its default even when pytest itself
+    # was started with SIGINT ignored (`nohup pytest ... &`), which Python would pass on to the runner.
     return subprocess.Popen([sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def interrupt_and_check(tmp_path, backend):
@@ -602,10 +605,12 @@ def test_ray_gives_the_local_pool_files_and_resumes(tiny_study, tmp_path):
     resumed = out / "runs" / "td3bc__hopper-ER5__s0"
     shutil.copytree(local / "runs" / "td3bc__hopper-ER5__s0", resumed)
     os.remove(resumed / "policy.pt")
-    args = [a if a != str(local) else str(out) for a in args] + ["--ray", "auto"]
+    # `--ray local`: a new local Ray of its own; `auto` would join any cluster running on the machine, and on a
+    # shared machine that may be another test session's, which can stop mid-test.
+    args = [a if a != str(local) else str(out) for a in args] + ["--ray", "local"]  # --jobs 2: 2 CPUs
     got = run_cli("reproduce.py", *args)
     assert got.returncode == 0, got.stdout + got.stderr
-    assert "1 to resume" in got.stdout and "1 to start" in got.stdout and "Ray: 2 CPU(s)" in got.stdout
+    assert "1 to resume" in got.stdout and "1 to start" in got.stdout and "Ray: 2 CPU(s)" in got.stdout, got.stdout
     assert "2 finished" in got.stdout
     assert f"python td3bc_pp.py --resume {resumed}" in (out / "logs" / "td3bc__hopper-ER5__s0.log").read_text()
     for name in ("td3bc__hopper-ER5__s0", "td3bc_pp__hopper-ER5__s0"):
@@ -613,12 +618,36 @@ def test_ray_gives_the_local_pool_files_and_resumes(tiny_study, tmp_path):
         assert (out / "runs" / name / "progress.csv").read_bytes() == (local / "runs" / name / "progress.csv").read_bytes()
         with np.load(out / "runs" / name / "q_values.npz") as a, np.load(local / "runs" / name / "q_values.npz") as b:
             assert all(np.array_equal(a[k], b[k]) for k in b.files)
-    assert json.loads((out / "study.json").read_text())["backend"] == "ray auto"
+    assert json.loads((out / "study.json").read_text())["backend"] == "ray local"
+
+
+def test_ray_addresses(monkeypatch):
+    """--ray auto joins the running cluster, else starts a local Ray with --jobs CPUs; --ray local always
+    starts a new one (never joining another's). A stand-in ray module records what is asked of Ray."""
+    calls, running = [], []
+
+    class FakeRay:
+        def init(self, address=None, num_cpus=None, **kw):
+            calls.append((address, num_cpus))
+            if address == "auto" and not running:
+                raise ConnectionError("no cluster")
+
+        def cluster_resources(self):
+            return {"CPU": 3}
+
+    monkeypatch.setitem(sys.modules, "ray", FakeRay())
+    RP.connect_ray("auto", 3)
+    assert calls == [("auto", None), (None, 3)]
+    calls.clear()
+    running.append(True)
+    RP.connect_ray("auto", 3)
+    RP.connect_ray("local", 3)
+    assert calls == [("auto", None), ("local", 3)]
 
 
 def test_ray_ctrl_c_stops_the_children(tmp_path):
     _need_ray()
-    interrupt_and_check(tmp_path, ["--ray", "auto"])
+    interrupt_and_check(tmp_path, ["--ray", "local"])
 
 
 # ---------------------------------------------------------------- report: plain run folders, the rule, labels
