@@ -241,6 +241,54 @@ def collapse(cell):
     return False, f"last two evaluations {last}, not both below 50 % of the peak → no collapse"
 
 
+LONG_AFTER = 150_000  # the study's length: the "past 150k" section covers runs that go beyond it
+HELD, FALL_POINTS = 3, 30.0  # issue 22: a drop of > 30 points from a plateau that lasts >= 3 evaluations
+FALL_RULE = (f"a plateau is a level a run held for {HELD} consecutive evaluations (the lowest of the {HELD}); a fall is "
+             f"a later stretch of {HELD} consecutive evaluations that all lie more than {FALL_POINTS:g} points below "
+             f"an earlier, non-overlapping plateau (its drop: plateau minus the highest of the {HELD})")
+
+
+def held_levels(steps, values, n=HELD):
+    """One run's score curve by FALL_RULE: (plateau, worst, drop), each (value, step of the window's first
+    evaluation) or None. plateau: the best level held for n evaluations (max over windows of the window's min);
+    worst: the lowest level not exceeded for n evaluations (min over windows of the window's max); drop: the
+    largest (plateau before - window max) over windows with a whole plateau window before them, as
+    (drop, plateau step, window step)."""
+    win = [(steps[i], values[i:i + n]) for i in range(len(values) - n + 1)]
+    if not win:
+        return None, None, None
+    plateau = max(((min(v), s) for s, v in win), key=lambda x: (x[0], -x[1]))
+    worst = min(((max(v), s) for s, v in win), key=lambda x: (x[0], x[1]))
+    drop, best = None, None
+    for j in range(n, len(win)):
+        level = (min(win[j - n][1]), win[j - n][0])  # the newest plateau window that ends before window j
+        best = level if best is None or level[0] > best[0] else best
+        d = best[0] - max(win[j][1])
+        if drop is None or d > drop[0]:
+            drop = (d, best[1], win[j][0])
+    return plateau, worst, drop
+
+
+def long_runs(runs, last=5):
+    """Rows of the "past 150k" table, one per run that went beyond LONG_AFTER updates."""
+    out = []
+    for r in sorted(runs, key=lambda r: (task_key(r.task), setting_key(r.setting), r.variant, r.seed)):
+        steps, values = r.series(SCORE)
+        if not steps or steps[-1] <= LONG_AFTER:
+            continue
+        m, sd = mean_std(values[-last:])
+        plateau, worst, drop = held_levels(steps, values)
+        after = [(s, v) for s, v in zip(steps, values) if s > LONG_AFTER]
+        _, worst_after, _ = held_levels([s for s, _ in after], [v for _, v in after])
+        fell = drop is not None and drop[0] > FALL_POINTS
+        out.append([f"{R.VARIANTS[r.variant].name} {r.task} {r.setting} s{r.seed}", fmt_steps(steps[-1]),
+                    f"{m:.1f} ± {sd:.1f}", f"{plateau[0]:.1f} @ {fmt_steps(plateau[1])}" if plateau else DASH,
+                    f"{worst_after[0]:.1f} @ {fmt_steps(worst_after[1])}" if worst_after else DASH,
+                    DASH if drop is None else f"{drop[0]:.1f} ({fmt_steps(drop[1])} → {fmt_steps(drop[2])})",
+                    "**fall**" if fell else "no fall"])
+    return out
+
+
 def fmt_steps(n):
     return DASH if n is None else f"{n // 1000}k" if n >= 1000 and n % 1000 == 0 else str(n)
 
@@ -436,6 +484,13 @@ def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_sc
         ups = max(r.updates for c in cells[row].values() for r in c.runs)
         md.append(f"- **{row[0]} {row[1]}** (updates reached: up to {fmt_steps(ups)}): "
                   + (" ".join(facts) or f"{DASH} (neither TD3+BC/TD3BC++ nor BEAR-QL/BEAR++ evaluated)"))
+    long = long_runs(runs)
+    if long:
+        md += ["", f"## Past {fmt_steps(LONG_AFTER)} updates", "",
+               f"Runs that went beyond {fmt_steps(LONG_AFTER)} updates, each seed on its own. Final 5: mean ± population "
+               f"std of the last 5 evaluations. Rule: {FALL_RULE}. Steps name a window's first evaluation.", "",
+               table(["Run", "Updates", "Final 5", f"Plateau (held {HELD})", f"Worst {HELD} after {fmt_steps(LONG_AFTER)}",
+                      "Largest drop (plateau → stretch)", "Verdict"], long)]
     sp = speeds(folders)
     if sp:
         md += ["", "## Measured speed", "", "Median updates/s of one finished run (evaluations included) from the "

@@ -33,10 +33,15 @@ def test_policy_loads_weights_only_and_runs_an_episode(path):
     task, role = os.path.basename(path)[:-3].split("_")
     assert M.TASKS[task].env_id == pol["env_id"] and pol["role"] == role
     pol, net = load(path)
-    ret = episode_returns(pol, net, episodes=1, noise=0.0, seed=10_000)
-    # the committed figure (experts/README.md) came from the same deterministic rollout code
+    ret = episode_returns(pol, net, episodes=5, noise=0.0, seed=10_000)
     assert np.isfinite(ret).all()
-    assert abs(ret[0] - pol["eval_return_mean"]) < 3 * pol["eval_return_std"] + 0.1 * abs(pol["eval_return_mean"]) + 50
+    # The committed held-out figure (experts/README.md: 50 episodes from env seeds 20000+, same rollout code)
+    # is the reference: the mean of 5 other episodes lies within 4 standard errors of it (+10 %). Not one
+    # episode against the tighter pick figure: another CPU rounds differently, and a single episode of the
+    # hopper expert can fall (1,222 from seed 10000 on an AMD EPYC, 3,000+ on the Intel Xeon that made it).
+    h = pol["eval_heldout"]
+    assert h["episodes"] == 50 and h["seeds"] == [20_000, 20_049]
+    assert abs(np.mean(ret) - h["return_mean"]) < 4 * h["return_std"] / np.sqrt(5) + 0.1 * abs(h["return_mean"]), ret
 
 
 def test_local_dataset_from_bundled_expert(tmp_path):

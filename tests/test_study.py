@@ -375,13 +375,13 @@ CSV_HEAD = ["step", "eval/normalized_score", "diag/grad_norm_policy_expert", "di
             "diag/q_expert_mean", "diag/q_nonexpert_mean"]
 
 
-def write_run(study, name, scores, done=True, diag=True, q=False):
+def write_run(study, name, scores, done=True, diag=True, q=False, step=1000):
     run = study / "runs" / name
     run.mkdir(parents=True)
     head = CSV_HEAD if diag else CSV_HEAD[:2]
     lines = [",".join(head)]
     for i, s in enumerate(scores):
-        vals = [1000 * (i + 1), s] + ([0.5 + i, 2.0 * (i + 1), "" if "gp" not in name and "pp" not in name else 1.0,
+        vals = [step * (i + 1), s] + ([0.5 + i, 2.0 * (i + 1), "" if "gp" not in name and "pp" not in name else 1.0,
                                        0.1, 0.2 * (i + 1), 3.0, 1.0] if diag else [])
         lines.append(",".join(map(str, vals)))
     (run / "progress.csv").write_text("\n".join(lines) + "\n")
@@ -735,3 +735,42 @@ def test_an_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path):
                   "--out", str(tmp_path / "study"))
     assert res.returncode == 2 and res.stderr.startswith("error: cannot reach a Ray cluster at 127.0.0.1:1")
     assert len(res.stderr.splitlines()) == 1 and not (tmp_path / "study").exists()
+
+
+def test_held_levels_plateau_and_fall_by_hand():
+    """Issue 22's rule: a plateau is the lowest of 3 consecutive evaluations; a fall is a later stretch of 3,
+    all more than 30 points below an earlier plateau (not overlapping it)."""
+    steps = [10_000 * (i + 1) for i in range(9)]
+    #        10k 20k 30k 40k 50k 60k 70k 80k 90k
+    values = [50, 90, 95, 92, 99, 60, 55, 58, 97]
+    plateau, worst, drop = RR.held_levels(steps, values)
+    assert plateau == (92, 30_000)  # windows' minima: 50, 90, 92, 60, 55, 55, 55 -> 92, the window from 30k
+    assert worst == (60, 60_000)  # windows' maxima: 95, 95, 99, 99, 99, 60, 97 -> 60 at 60k
+    assert drop == (32, 30_000, 60_000)  # plateau 92 (30k-50k) minus max(60, 55, 58)
+    # a single bad evaluation, or two, is no stretch: the drop counts the highest of the 3
+    assert RR.held_levels(steps, [90, 92, 95, 10, 15, 91, 93, 90, 94])[2][0] == 90 - 91
+    # the stretch must not overlap its plateau window, and needs 3 + 3 evaluations at least
+    assert RR.held_levels(steps[:5], [90, 90, 90, 10, 10])[2] is None
+    assert RR.held_levels(steps[:2], [1, 2]) == (None, None, None)
+
+
+def test_report_past_150k_section(tmp_path):
+    study = tmp_path / "long"
+    # 20 evaluations every 10k: a plateau near 90, then from 170k three evaluations below 55 (a fall of > 30)
+    write_run(study, "td3bc_pp__walker2d-ER7__s0", [60, 80, 90, 91, 92, 93, 91, 92, 90, 92,
+                                                    91, 90, 92, 91, 90, 92, 50, 55, 40, 85], step=10_000)
+    write_run(study, "td3bc_pp__walker2d-ER7__s1", [90] * 15, step=10_000)  # stops at 150k: not in the section
+    write_run(study, "td3bc_pp__walker2d-ER7__s2", [85, 88, 90, 91, 90, 89, 90, 91, 90, 92,
+                                                    91, 90, 92, 91, 90, 92, 89, 90], step=10_000)
+    md, _, _ = RR.build_report(str(study), plots=False)
+    part = md.split("## Past 150k updates", 1)[1].split("\n## ", 1)[0]
+    assert RR.FALL_RULE in part
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")[1:]]
+            for ln in part.splitlines() if ln.startswith("| TD3BC++")}
+    assert set(rows) == {"TD3BC++ walker2d ER7 s0", "TD3BC++ walker2d ER7 s2"}
+    # s0: last 5 (92, 50, 55, 40, 85) -> 64.4 +- sqrt(2077.2 / 5) = 20.4; plateau 91 = min(91, 92, 93), first
+    # held from 40k; after 150k the windows start at 160k: maxima of (92, 50, 55), (50, 55, 40), (55, 40, 85)
+    # -> worst 55 at 170k; the largest drop: 91 - 55 = 36, from the 40k plateau to the 170k stretch
+    assert rows["TD3BC++ walker2d ER7 s0"] == ["200k", "64.4 ± 20.4", "91.0 @ 40k", "55.0 @ 170k",
+                                               "36.0 (40k → 170k)", "**fall**"]
+    assert rows["TD3BC++ walker2d ER7 s2"][-1] == "no fall" and rows["TD3BC++ walker2d ER7 s2"][0] == "180k"

@@ -350,6 +350,8 @@ def test_bad_files(tmp_path, dataset):
         "action bound": (dict(good, actions=good["actions"] * np.float32(3)), "outside the action"),
         "metadata": (dict(good, metadata=np.array(json.dumps({"format": "other"}))), "format"),
         "metadata json": (dict(good, metadata=np.array("{not json")), "JSON"),
+        # JSON that is no object (issue 18: this gave td3bc_pp.py a traceback while bear_pp.py said why)
+        "metadata list": (dict(good, metadata=np.array(json.dumps([1, 2]))), "expected format 'contaminated-v1'"),
     }
     for name, (arrays, match) in cases.items():
         path = tmp_path / f"{name.replace(' ', '_')}.npz"
