@@ -433,6 +433,23 @@ def test_resume_with_more_updates_extends_a_finished_run(dataset, tmp_path):
     assert json.load(open(os.path.join(short, "config.json")))["total_updates"] == 100
 
 
+
+def test_resume_refuses_another_dataset_at_the_same_path(dataset, tmp_path):
+    """A rebuild on another CPU can give other arrays at the same path (docs/results/long/README.md): --resume
+    compares the dataset's metadata (counts, average reward) with the run's and refuses a different one."""
+    def write(path, z, meta):  # the two fields make_contaminated.py records
+        meta = dict(meta, counts={"total": len(z["rewards"])}, average_reward=float(np.mean(z["rewards"], dtype=np.float64)))
+        np.savez(path, **dict(z, metadata=np.array(json.dumps(meta))))
+
+    data, z = str(tmp_path / "data.npz"), dict(np.load(dataset, allow_pickle=False))
+    meta = json.loads(str(z.pop("metadata")[()]))
+    write(data, z, meta)
+    d = run(data, tmp_path, "r", "--total-updates", "20", "--eval-every", "10", "--save-every", "10")
+    assert T.main(["--resume", d, "--total-updates", "30"]) == 0  # the same file: continues
+    write(data, dict(z, rewards=z["rewards"] + np.float32(0.5)), meta)  # same shape and keys, other rewards
+    with pytest.raises(T.UsageError, match="not the dataset this run started with"):
+        T.main(["--resume", d, "--total-updates", "40"])
+
 # ---------------------------------------------------------------- the newcomer's path
 def test_ctrl_c_saves_a_checkpoint_and_the_resumed_run_equals_an_uninterrupted_one(dataset, tmp_path, monkeypatch):
     """SIGINT during update 30 (no --save-every checkpoint yet): the update finishes, checkpoint.pt
