@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-VERSION = "1.0"
+VERSION = "1.1"  # 1.1: policy rollouts in CPU-independent float64 arithmetic (load_policy)
 FORMAT = "contaminated-v1"
 # The arrays of the format and their dtypes (docs/datasets.md).
 FLOAT_KEYS = ("observations", "actions", "rewards", "next_observations")
@@ -636,17 +636,20 @@ def load_policy(path):
                   "rollout_noise": float(p.get("rollout_noise", DEFAULT_POLICY_NOISE))}
     except (KeyError, ValueError, TypeError, RuntimeError) as e:
         raise UsageError(f"{path} is a broken policy-v1 file ({one_line(e)}); write it again")
-    # One rollout step = one env step + this small numpy forward (a torch call per step costs ~5x more).
-    weights = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy())
+    # One rollout step = one env step + this small numpy forward (a torch call per step costs more). In
+    # float64 with elementwise products, numpy's pairwise row sums and math.tanh: no BLAS call and no SIMD
+    # ufunc whose kernel depends on the CPU, so every x86 machine computes the same actions (docs/datasets.md).
+    weights = [(m.weight.detach().double().numpy(), m.bias.detach().double().numpy())
                for m in net if isinstance(m, nn.Linear)]
+    mean, std = mean.astype(np.float64), std.astype(np.float64)
 
     def act(obs):
-        h = (np.asarray(obs, np.float32) - mean) / std
+        h = (np.asarray(obs, np.float32).astype(np.float64) - mean) / std
         for j, (w, b) in enumerate(weights):
-            h = w @ h + b
+            h = (w * h).sum(axis=1) + b
             if j < len(weights) - 1:
-                h = np.maximum(h, 0)
-        return header["max_action"] * np.tanh(h[:act_dim])
+                h = np.maximum(h, 0.0)
+        return np.array([header["max_action"] * math.tanh(x) for x in h[:act_dim]], np.float32)
 
     return header, act
 

@@ -726,3 +726,21 @@ def test_interrupt_while_writing_leaves_nothing(tmp_path, outdir, capsys, monkey
     with pytest.raises(KeyboardInterrupt):
         mc.write_dataset(str(outdir / "y.npz"), mc.mix_concat(mc_tiny(3), mc_tiny(2)), {"format": "contaminated-v1"})
     assert os.listdir(outdir) == []
+
+
+def test_policy_rollout_is_the_same_whatever_kernels_the_cpu_picks(tmp_path):
+    """A policy rollout must not depend on which BLAS and SIMD kernels this CPU selects: then the same
+    command builds the same file on every x86 machine (a run resumed elsewhere trains on the same data).
+    The numpy matmul + np.tanh forward failed this (OPENBLAS_CORETYPE=Sandybridge changed the episodes)."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    found = " ".join(f for f in __cpu_dispatch__ if __cpu_features__.get(f))  # numpy's runtime-picked SIMD
+    outs = []
+    for extra in ({}, {"OPENBLAS_CORETYPE": "Sandybridge", "NPY_DISABLE_CPU_FEATURES": found}):
+        out = tmp_path / f"p{len(outs)}.npz"
+        p = subprocess.run([sys.executable, str(ROOT / "make_contaminated.py"), "--expert",
+                            f"policy:{ROOT / 'experts' / 'hopper_expert.pt'}", "--ratio", "0", "--size", "3000",
+                            "--out", str(out)], cwd=tmp_path, capture_output=True, text=True,
+                           env={**os.environ, **extra})
+        assert p.returncode == 0, p.stderr
+        outs.append(mc_load(out)[0])
+    assert all(np.array_equal(outs[0][k], outs[1][k]) for k in outs[0])
