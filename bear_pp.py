@@ -701,11 +701,12 @@ def open_run(args, script):
     device = torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and
                                                              torch.cuda.is_available()) else "cpu")
     data, meta = load_dataset(args.dataset)
-    then = saved.get("dataset_metadata") or {} if args.resume else meta  # a rebuild on another CPU can differ
-    if any(then[k] != meta.get(k) for k in ("counts", "average_reward") if k in then):
-        raise UsageError(f"'{args.dataset}' is not the dataset this run started with (average reward "
-                         f"{meta.get('average_reward')}, the run's {then.get('average_reward')}); rebuild it where "
-                         f"it comes out the same (docs/results/long/README.md), or start a new run")
+    if args.resume:  # the same path may hold another build (docs/datasets.md: builds of tool 1.0 differ by CPU)
+        then = saved.get("dataset_metadata") or {}
+        if any(then[k] != meta.get(k) for k in ("counts", "average_reward") if k in then):
+            raise UsageError(f"'{args.dataset}' is not the dataset this run started with (average reward "
+                             f"{meta.get('average_reward')}, the run's {then.get('average_reward')}); rebuild the "
+                             f"run's dataset (docs/datasets.md) or start a new run")
     resolve_preset(args, args.env_id or meta["env_id"])
     env, env_id, max_action, ref, ref_source = eval_env(args, data, meta)
     name = args.run_name or f"{meta.get('setting', 'dataset')}__{script}__{args.seed}__{int(time.time())}"

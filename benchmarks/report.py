@@ -277,7 +277,7 @@ def long_runs(runs, last=5):
         if not steps or steps[-1] <= LONG_AFTER:
             continue
         m, sd = mean_std(values[-last:])
-        plateau, worst, drop = held_levels(steps, values)
+        plateau, _, drop = held_levels(steps, values)
         after = [(s, v) for s, v in zip(steps, values) if s > LONG_AFTER]
         _, worst_after, _ = held_levels([s for s, _ in after], [v for _, v in after])
         fell = drop is not None and drop[0] > FALL_POINTS
