@@ -178,3 +178,44 @@ def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_ke
              f"top: histograms at the final evaluation ({R.VARIANTS[pair[0]].name} without GP, "
              f"{R.VARIANTS[pair[1]].name} with GP); bottom: mean Q over training")
     return made
+
+
+def plot_long(groups, experts, plot_dir, long_after, until, curve):
+    """One figure for the runs past the study's length: a panel per (task, setting) with each variant's seed mean
+    (line), min–max band and seeds (thin, labelled at their last evaluation), up to `until` updates.
+    groups[(task, setting)]: runs; experts[(task, setting)]: a score for the dotted line or None.
+    Returns (title, path, caption)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    rows = list(groups)
+    fig, axes = plt.subplots(1, len(rows), figsize=(7.5 * len(rows), 4.4), squeeze=False)
+    for ax, row in zip(axes[0], rows):
+        for s in [s for s in R.VARIANTS if any(r.variant == s for r in groups[row])]:
+            runs = sorted((r for r in groups[row] if r.variant == s), key=lambda r: r.seed)
+            steps, mean, lo, hi = curve(runs, SCORE)
+            ax.plot(steps, mean, color=COLORS[s], linewidth=2, label=f"{R.VARIANTS[s].name} ({seeds_label(len(runs))}): mean")
+            ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0, label="min–max over seeds")
+            for r in runs:
+                x, y = r.series(SCORE)
+                ax.plot(x, y, color=COLORS[s], linewidth=0.7, alpha=0.6)
+                ax.annotate(f"s{r.seed}", (x[-1], y[-1]), xytext=(3, 0), textcoords="offset points", fontsize=7,
+                            color=COLORS[s], va="center")
+        ax.axvline(long_after, color="#555555", linestyle="--", linewidth=0.8, label=f"{long_after // 1000}k (the study)")
+        if experts.get(row) is not None:
+            ax.axhline(experts[row], color="k", linestyle=":", linewidth=1, label="expert score")
+        last = max(r.series(SCORE)[0][-1] for r in groups[row])
+        ax.set_xlim(0, max(until, last) * 1.03)
+        ax.set(ylabel="normalised score", title=f"{row[0]} {row[1]}: past {long_after // 1000}k updates")
+        _updates_axis(ax, FuncFormatter)
+        ax.legend(fontsize=7, loc="lower left")
+    os.makedirs(plot_dir, exist_ok=True)
+    path = os.path.join(plot_dir, "curves_past_150k.png" if long_after == 150_000 else f"curves_past_{long_after}.png")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return ("Learning curves past the study's length", path,
+            f"normalised score per evaluation to {until // 1000}k updates; thick line: mean over the seeds evaluated "
+            f"there, band: min–max, thin lines: each seed")

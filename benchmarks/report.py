@@ -2,6 +2,7 @@
 
     python benchmarks/report.py FOLDER [FOLDER ...] [--final-evals K] [--md PATH] [--plots DIR]
     python benchmarks/report.py STUDY --export DIR     # a study's small files, to commit
+    python benchmarks/report.py STUDY --long DIR       # runs of DIR only in the "Past 150k updates" section
 
 A FOLDER is a reproduce.py study (STUDY/runs/<variant>__<task>-<setting>__s<seed>/) or any folder of plain
 trainer run folders (config.json + progress.csv; the cell is read from config.json). Several make one
@@ -28,6 +29,7 @@ DASH = "—"
 RUN_RE = re.compile(r"^(?P<variant>.+?)__(?P<task>[^-_]+)-(?P<setting>.+)__s(?P<seed>\d+)$")
 TASK_ORDER = ["walker2d", "hopper", "halfcheetah", "door", "hammer", "pen", "relocate"]
 SCORE = P.SCORE
+EPISODES = "eval/episode_returns"  # one evaluation's episode returns, space-separated (both trainers write it)
 PAIRS = [("td3bc", "td3bc_pp"), ("bear_ql", "bear_pp")]  # (baseline, its ++ version)
 COLLAPSE_RULE = ("a collapse is a sustained fall after a peak: the seed-mean curve peaks above 0, at least two "
                  "evaluations follow the peak, and the last two both lie below 50 % of it")
@@ -65,7 +67,7 @@ class RunData:
     setting: str
     seed: int
     path: str
-    rows: list  # progress.csv rows, values as floats (nan where empty or not a number)
+    rows: list  # progress.csv rows, values as floats (nan where empty or not a number); EPISODES: a tuple
     config: dict  # config.json, or None
     done: bool  # policy.pt exists
 
@@ -88,11 +90,16 @@ def _float(text):
         return math.nan  # also the string column eval/episode_returns
 
 
+def _episodes(text):
+    return tuple(v for v in map(_float, (text or "").split()) if math.isfinite(v))
+
+
 def read_progress(path):
     if not os.path.isfile(path):
         return []
     with open(path, newline="") as f:
-        rows = [{k: _float(v) for k, v in row.items() if k is not None} for row in csv.DictReader(f)]
+        rows = [{k: _episodes(v) if k == EPISODES else _float(v) for k, v in row.items() if k is not None}
+                for row in csv.DictReader(f)]
     return [r for r in rows if math.isfinite(r.get("step", math.nan))]
 
 
@@ -242,6 +249,7 @@ def collapse(cell):
 
 
 LONG_AFTER = 150_000  # the study's length: the "past 150k" section covers runs that go beyond it
+LONG_UNTIL = 500_000  # issue 22's length: the figure's axis reaches it, so a run's remaining part shows as a gap
 HELD, FALL_POINTS = 3, 30.0  # issue 22: a drop of > 30 points from a plateau that lasts >= 3 evaluations
 FALL_RULE = (f"a plateau is a level a run held for {HELD} consecutive evaluations (the lowest of the {HELD}); a fall is "
              f"a later stretch of {HELD} consecutive evaluations that all lie more than {FALL_POINTS:g} points below "
@@ -269,23 +277,70 @@ def held_levels(steps, values, n=HELD):
     return plateau, worst, drop
 
 
+def planned(r):
+    """The updates a run's config.json asks for (total_updates), or None."""
+    n = r.config.get("total_updates") if isinstance(r.config, dict) else None
+    return n if isinstance(n, int) and not isinstance(n, bool) else None
+
+
+def past(runs):
+    """The runs evaluated beyond LONG_AFTER updates or started for more, in table order."""
+    return [r for r in sorted(runs, key=lambda r: (task_key(r.task), setting_key(r.setting), r.variant, r.seed))
+            if r.series(SCORE)[0] and (r.series(SCORE)[0][-1] > LONG_AFTER or (planned(r) or 0) > LONG_AFTER)]
+
+
+def run_label(r):
+    return f"{R.VARIANTS[r.variant].name} {r.task} {r.setting} s{r.seed}"
+
+
 def long_runs(runs, last=5):
-    """Rows of the "past 150k" table, one per run that went beyond LONG_AFTER updates."""
+    """Rows of the "past 150k" table, one per run of past(runs)."""
     out = []
-    for r in sorted(runs, key=lambda r: (task_key(r.task), setting_key(r.setting), r.variant, r.seed)):
+    for r in past(runs):
         steps, values = r.series(SCORE)
-        if not steps or steps[-1] <= LONG_AFTER:
-            continue
         m, sd = mean_std(values[-last:])
         plateau, _, drop = held_levels(steps, values)
         after = [(s, v) for s, v in zip(steps, values) if s > LONG_AFTER]
         _, worst_after, _ = held_levels([s for s, _ in after], [v for _, v in after])
         fell = drop is not None and drop[0] > FALL_POINTS
-        out.append([f"{R.VARIANTS[r.variant].name} {r.task} {r.setting} s{r.seed}", fmt_steps(steps[-1]),
+        goal = f" of {fmt_steps(planned(r))}" if planned(r) and planned(r) > steps[-1] else ""
+        out.append([run_label(r), fmt_steps(steps[-1]) + goal,
                     f"{m:.1f} ± {sd:.1f}", f"{plateau[0]:.1f} @ {fmt_steps(plateau[1])}" if plateau else DASH,
                     f"{worst_after[0]:.1f} @ {fmt_steps(worst_after[1])}" if worst_after else DASH,
                     DASH if drop is None else f"{drop[0]:.1f} ({fmt_steps(drop[1])} → {fmt_steps(drop[2])})",
-                    "**fall**" if fell else "no fall"])
+                    "**fall**" if fell else "no fall" + (" so far" if goal else "")])
+    return out
+
+
+# What issue 22 asks to look at when a run falls: the critic, the actor, the episodes.
+AT_FALL = [("losses/critic", "TD loss", "{:.1f}"), ("diag/q_expert_mean", "Q expert a", "{:.0f}"),
+           ("diag/q_nonexpert_mean", "Q non-expert a", "{:.0f}"),
+           ("diag/grad_norm_policy_nonexpert", "‖∇ₐQ₁‖ at π, non-expert s", "{:.1f}"),
+           ("diag/divergence_p75_expert", "divergence p75, expert s", "{:.3f}"),
+           ("diag/divergence_p75_nonexpert", "non-expert s", "{:.2f}"), ("cr/weight_mean", "CR weight", "{:.2f}")]
+
+
+def fall_diagnostics(runs):
+    """Rows of the "at the fall" table: for each run that fell by FALL_RULE, its plateau window and its fall
+    stretch (the largest drop's), each with the mean score, the range of its episodes and the means of AT_FALL
+    over the window's HELD evaluations."""
+    out = []
+    for r in past(runs):
+        steps, values = r.series(SCORE)
+        _, _, drop = held_levels(steps, values)
+        if drop is None or drop[0] <= FALL_POINTS:
+            continue
+        for what, start in (("plateau", drop[1]), ("fall", drop[2])):
+            window = steps[steps.index(start):][:HELD]
+            rows = [row for row in r.rows if int(row["step"]) in window]
+            eps = [e for row in rows for e in row.get(EPISODES, ())]
+            cells = []
+            for key, _, form in AT_FALL:
+                got = [row[key] for row in rows if math.isfinite(row.get(key, math.nan))]
+                cells.append(form.format(sum(got) / len(got)) if got else DASH)
+            out.append([run_label(r), f"{what} {fmt_steps(window[0])}–{fmt_steps(window[-1])}",
+                        f"{sum(values[steps.index(s)] for s in window) / len(window):.1f}",
+                        f"{min(eps):,.0f} – {max(eps):,.0f} ({len(eps)})" if eps else DASH, *cells])
     return out
 
 
@@ -437,11 +492,21 @@ def speeds(folders):
 
 
 def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_scores=None, hist_rows=None,
-                 plots=True, preamble=None, command=None, read_datasets=True):
+                 plots=True, preamble=None, command=None, read_datasets=True, long_folders=()):
     """Write the markdown report (and the figures); returns (text, [png paths], notes). preamble: the page's
-    own text; a line `<!-- report -->` in it marks where the report goes (default: after it)."""
+    own text; a line `<!-- report -->` in it marks where the report goes (default: after it). long_folders:
+    runs that appear only in the "past 150k" section (with the folders' own runs beyond 150k)."""
     folders = [folders] if isinstance(folders, (str, os.PathLike)) else list(folders)
     folders, runs, notes = load_folders(folders)
+    extra = []
+    if long_folders:
+        _, extra, more = load_folders(long_folders)
+        notes += more
+    beyond = past(runs + extra)
+    twice = sorted({r.name for r in beyond if sum(q.name == r.name for q in beyond) > 1})
+    if twice:
+        raise R.UsageError(f"run {twice[0]} is beyond {fmt_steps(LONG_AFTER)} updates both in the folders and in --long; "
+                           f"pass it once")
     md_path = os.path.abspath(md_path or os.path.join(folders[0][0], "report.md"))
     plot_dir = os.path.abspath(plot_dir or os.path.join(folders[0][0], "plots"))
     variants = [s for s in R.VARIANTS if s in {r.variant for r in runs}]
@@ -463,7 +528,8 @@ def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_sc
         e = experts[row]
         return DASH if e["score"] is None else f"{e['score']:.1f}" + (f" / {e['dataset'][0]:.1f}" if e["dataset"] and e["dataset"][1] != e["label"] else "")
 
-    md = [f"Written by `{command}` from {len(runs)} run folders in {len(folders)} folder(s).", "",
+    long_note = f" (and {len(extra)} for the past-{fmt_steps(LONG_AFTER)} section only)" if extra else ""
+    md = [f"Written by `{command}` from {len(runs)} run folders in {len(folders)} folder(s){long_note}.", "",
           "## Table 1: normalised score", "",
           f"D4RL normalised score 100·(R − min)/(max − min), mean ± std over the final K = {final_evals} evaluations "
           "of every seed (all of them where a run has fewer), pooled over the seeds (population std). Rows \"paper\": "
@@ -484,13 +550,31 @@ def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_sc
         ups = max(r.updates for c in cells[row].values() for r in c.runs)
         md.append(f"- **{row[0]} {row[1]}** (updates reached: up to {fmt_steps(ups)}): "
                   + (" ".join(facts) or f"{DASH} (neither TD3+BC/TD3BC++ nor BEAR-QL/BEAR++ evaluated)"))
-    long = long_runs(runs)
-    if long:
+    pngs = []
+    if beyond:
         md += ["", f"## Past {fmt_steps(LONG_AFTER)} updates", "",
-               f"Runs that went beyond {fmt_steps(LONG_AFTER)} updates, each seed on its own. Final 5: mean ± population "
+               f"Runs that went beyond {fmt_steps(LONG_AFTER)} updates or were started for more (updates: reached of "
+               f"planned), each seed on its own. Final 5: mean ± population "
                f"std of the last 5 evaluations. Rule: {FALL_RULE}. Steps name a window's first evaluation.", "",
                table(["Run", "Updates", "Final 5", f"Plateau (held {HELD})", f"Worst {HELD} after {fmt_steps(LONG_AFTER)}",
-                      "Largest drop (plateau → stretch)", "Verdict"], long)]
+                      "Largest drop (plateau → stretch)", "Verdict"], long_runs(beyond)), ""]
+        at_fall = fall_diagnostics(beyond)
+        md += ["### At the fall", "", f"Each fallen run's plateau window and fall stretch: means over the {HELD} "
+               f"evaluations of each; episodes: lowest – highest return of their episodes (how many). Q of the "
+               f"held-out dataset actions; ‖∇ₐQ₁‖ and divergence ‖π(s) − a‖² (75th percentile) on held-out states.", "",
+               table(["Run", "Window", "Score", "Episodes", *(name for _, name, _ in AT_FALL)], at_fall)
+               ] if at_fall else [f"No run fell by the rule, so there is no table of diagnostics at a fall."]
+        groups = {}
+        for r in beyond:
+            groups.setdefault((r.task, r.setting), []).append(r)
+        if plots and have_matplotlib():
+            for row in groups:
+                if row not in experts:
+                    experts[row] = expert_reference(row[0], groups[row], expert_scores or {}, read_datasets)
+            title, path, caption = P.plot_long(groups, {r: experts[r]["score"] for r in groups}, plot_dir, LONG_AFTER,
+                                               LONG_UNTIL, curve)
+            md += ["", f"![{title}]({os.path.relpath(path, os.path.dirname(md_path))})", "", caption + "."]
+            pngs.append(path)
     sp = speeds(folders)
     if sp:
         md += ["", "## Measured speed", "", "Median updates/s of one finished run (evaluations included) from the "
@@ -498,7 +582,6 @@ def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_sc
                table(["Variant", "Runs", "Updates/s"], [[R.VARIANTS[s].name, n, f"{u:.0f}"] for s, (n, u) in
                                                          sorted(sp.items(), key=lambda kv: list(R.VARIANTS).index(kv[0]))])]
     md += ["", "## Figures", ""]
-    pngs = []
     if not plots:
         md.append("Plots not requested.")
     elif not have_matplotlib():
@@ -584,6 +667,8 @@ def main(argv=None):
     p.add_argument("folder", nargs="+", help="study folders (reproduce.py --out) or folders of trainer runs")
     p.add_argument("--export", type=str, default=None, metavar="DIR",
                    help="copy the study's small files (no checkpoints, logs, datasets) into DIR and write no report")
+    p.add_argument("--long", action="append", default=[], metavar="DIR",
+                   help="folder of runs beyond 150k updates for the past-150k section only (not pooled in Table 1)")
     p.add_argument("--final-evals", type=int, default=10, help="K: final evaluations per seed in the score")
     p.add_argument("--md", type=str, default=None, help="markdown output (default FOLDER/report.md)")
     p.add_argument("--plots", type=str, default=None, help="folder for the PNGs (default FOLDER/plots)")
@@ -601,7 +686,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.final_evals < 1:
         raise R.UsageError(f"--final-evals must be >= 1, got {args.final_evals}")
-    for folder in args.folder:
+    for folder in args.folder + args.long:
         if not os.path.isdir(folder):
             raise R.UsageError(f"no folder {folder}; pass a reproduce.py --out folder or a folder of trainer runs")
     if args.export:
@@ -627,7 +712,7 @@ def main(argv=None):
             raise R.UsageError(f"cannot read --preamble {args.preamble} ({e.strerror}); pass a markdown file")
     _, pngs, notes = build_report(args.folder, args.final_evals, args.md, args.plots, overrides, hist,
                                   not args.no_plots, preamble, command_line(argv, args.folder),
-                                  not args.no_dataset_files)
+                                  not args.no_dataset_files, args.long)
     for n in notes:
         print(f"note: {n}", file=sys.stderr)
     md_path = args.md or os.path.join(args.folder[0], "report.md")

@@ -3,6 +3,7 @@
 The expected commands are written out from the issue's variant list, and the expected table cells
 are computed by hand from the hand-written progress.csv values, not by calling the code under test.
 """
+import csv
 import json
 import os
 import shutil
@@ -763,7 +764,7 @@ def test_report_past_150k_section(tmp_path):
     write_run(study, "td3bc_pp__walker2d-ER7__s2", [85, 88, 90, 91, 90, 89, 90, 91, 90, 92,
                                                     91, 90, 92, 91, 90, 92, 89, 90], step=10_000)
     md, _, _ = RR.build_report(str(study), plots=False)
-    part = md.split("## Past 150k updates", 1)[1].split("\n## ", 1)[0]
+    part = md.split("## Past 150k updates", 1)[1].split("\n## ", 1)[0].split("### At the fall", 1)[0]
     assert RR.FALL_RULE in part
     rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")[1:]]
             for ln in part.splitlines() if ln.startswith("| TD3BC++")}
@@ -774,3 +775,68 @@ def test_report_past_150k_section(tmp_path):
     assert rows["TD3BC++ walker2d ER7 s0"] == ["200k", "64.4 ± 20.4", "91.0 @ 40k", "55.0 @ 170k",
                                                "36.0 (40k → 170k)", "**fall**"]
     assert rows["TD3BC++ walker2d ER7 s2"][-1] == "no fall" and rows["TD3BC++ walker2d ER7 s2"][0] == "180k"
+
+
+def write_long_run(folder, name, rows, total=500_000):
+    """A trainer run folder with config.json (planned updates) and the columns AT_FALL reads; rows:
+    (step, score, td_loss, q_expert, q_nonexpert, grad_nonexpert, div_expert, div_nonexpert, cr, episodes)."""
+    run = folder / name
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"algo": "TD3BC++", "seed": int(name[-1]), "total_updates": total,
+                                                 "dataset_metadata": {"task": "walker2d", "ratio": 0.7}}))
+    head = ["step", "eval/normalized_score", "losses/critic", "diag/q_expert_mean", "diag/q_nonexpert_mean",
+            "diag/grad_norm_policy_nonexpert", "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
+            "cr/weight_mean", "eval/episode_returns"]
+    with open(run / "progress.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(head)
+        for row in rows:
+            w.writerow([*row[:-1], " ".join(f"{e:.1f}" for e in row[-1])])
+    return run
+
+
+def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
+    """Issue 22: runs in --long appear only in the past-150k section (not pooled in Table 1), runs started for
+    more than 150k appear with "reached of planned", and a run that falls gets the critic, actor and episode
+    numbers of its plateau window and its fall stretch, each the mean over the window's 3 evaluations."""
+    study = tmp_path / "study"
+    write_run(study, "td3bc_pp__walker2d-ER7__s0", [80, 90, 91], step=50_000)
+    long = tmp_path / "long"
+    scores = [60, 90, 92, 94, 91, 90, 93, 50, 40, 45, 88]  # 10k ... 110k: plateau 91 from 30k, fall from 80k
+    rows = [(10_000 * (i + 1), v, 10.0 * (i + 1), 300.0 + i, 100.0 - i, 5.0 + i, 0.1, 1.0 + i, 0.5,
+             (v * 40 - 100, v * 40 + 100)) for i, v in enumerate(scores)]
+    write_long_run(long, "s0", rows)
+    write_long_run(long, "s1", [(10_000 * (i + 1), 90.0, 1, 1, 1, 1, 1, 1, 1, (3600.0,)) for i in range(16)])
+    md, pngs, _ = RR.build_report(str(study), plots=False, long_folders=[str(long)])
+    # Table 1 holds the study's run only: its score is the mean of its 3 evaluations, 87.0
+    assert section_rows(md, "Table 1: normalised score")[("walker2d", "ER7")][0].startswith("87.0 ± ")
+    part = md.split("## Past 150k updates", 1)[1].split("\n## ", 1)[0]
+    table = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")[1:]]
+             for ln in part.split("### At the fall", 1)[0].splitlines() if ln.startswith("| TD3BC++")}
+    # both long runs (s0 never passed 150k but is planned for 500k); the study's 150k-length run is not there
+    # last 5: 93, 50, 40, 45, 88 -> 63.2 ± sqrt(2546.8 / 5) = 22.6
+    assert table["TD3BC++ walker2d ER7 s0"][:2] == ["110k of 500k", "63.2 ± 22.6"]
+    assert table["TD3BC++ walker2d ER7 s0"][-2:] == ["41.0 (30k → 80k)", "**fall**"]  # 91 - max(50, 40, 45)
+    assert table["TD3BC++ walker2d ER7 s1"][0] == "160k of 500k" and table["TD3BC++ walker2d ER7 s1"][-1] == "no fall so far"
+    assert len(table) == 2
+    at = {ln.split("|")[2].strip(): [c.strip() for c in ln.strip().strip("|").split("|")[2:]]
+          for ln in part.split("### At the fall", 1)[1].splitlines() if ln.startswith("| TD3BC++")}
+    # plateau window 30k-50k = evaluations i = 2, 3, 4 (scores 92, 94, 91; episodes score·40 ± 100); fall
+    # stretch 80k-100k = i = 7, 8, 9; TD loss 10(i+1), Q 300+i and 100-i, grad 5+i, divergence 0.1 and 1+i
+    assert at["plateau 30k–50k"] == ["92.3", "3,540 – 3,860 (6)", "40.0", "303", "97", "8.0", "0.100", "4.00", "0.50"]
+    assert at["fall 80k–100k"] == ["45.0", "1,500 – 2,100 (6)", "90.0", "308", "92", "13.0", "0.100", "9.00", "0.50"]
+    assert len(at) == 2  # only the fallen run
+    # the same run once in the folders (beyond 150k) and once in --long is an error
+    with pytest.raises(RR.R.UsageError, match="both in the folders and in --long"):
+        RR.build_report(str(long), plots=False, long_folders=[str(long)])
+
+
+def test_report_past_150k_figure(tmp_path):
+    pytest.importorskip("matplotlib")
+    long = tmp_path / "long"
+    write_long_run(long, "s0", [(10_000 * (i + 1), 90.0 - i, 1, 1, 1, 1, 1, 1, 1, (3600.0,)) for i in range(20)])
+    out = tmp_path / "out"
+    md, pngs, _ = RR.build_report(str(long), md_path=str(out / "r.md"), plot_dir=str(out / "plots"))
+    fig = str(out / "plots" / "curves_past_150k.png")
+    assert fig in pngs and os.path.getsize(fig) > 0
+    assert "(plots/curves_past_150k.png)" in md.split("## Past 150k updates", 1)[1].split("\n## ", 1)[0]
