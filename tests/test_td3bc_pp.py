@@ -522,3 +522,35 @@ def test_other_env_needs_a_flag_and_scores_with_its_own_reference(tmp_path):
     row = read_csv(str(tmp_path / "b" / "progress.csv"))[0]
     expected = 100 * (float(row["eval/return"]) + 280.178953) / (12135.0 + 280.178953)
     assert float(row["eval/normalized_score"]) == pytest.approx(expected)
+
+
+# ---------------------------------------------------------------- benchmarks/episodes.py (issue 22)
+def test_episodes_py_replays_the_runs_own_evaluation(dataset, tmp_path):
+    """benchmarks/episodes.py looks at where a run's episodes go; it must play the very episodes the run's
+    evaluation played (the same actor, state normalisation and env seeds), so its returns are progress.csv's."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import episodes as E
+    d = run(dataset, tmp_path, "r", "--total-updates", "20", "--eval-every", "20", "--save-every", "20",
+            "--eval-episodes", "3")
+    with open(os.path.join(d, "progress.csv")) as f:
+        logged = list(csv.DictReader(f))[-1]["eval/episode_returns"].split()
+    res = E.episodes(d, n=3, at=(0, 2), k=5)
+    assert res["update"] == 20 and [f"{e['return']:.1f}" for e in res["episodes"]] == logged
+    assert all(0 <= e["expert_share_near"]["0"] <= 1 for e in res["episodes"])
+    with pytest.raises(T.UsageError, match="not a td3bc_pp.py run"):
+        (tmp_path / "other").mkdir()
+        (tmp_path / "other" / "config.json").write_text(json.dumps({"algo": "BEAR++"}))
+        E.episodes(str(tmp_path / "other"))
+
+
+def test_episodes_py_nearest_data_and_early_share_by_hand():
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import episodes as E
+    X = np.array([[0, 0], [1, 0], [0, 2], [5, 5]], np.float32)
+    share, dist = E.nearest_share(X, np.array([True, False, False, True]), np.array([0.1, 0.0], np.float32), 2)
+    assert share == 0.5 and dist == pytest.approx(0.9)  # rows 0 and 1 are nearest; the 2nd lies 0.9 away
+    # two episodes, [0, 1, 2] and [10, 11]: episode steps 0, 1, 2, 0, 1; the first two transitions are expert
+    data = {"observations": np.array([[0], [1], [2], [10], [11]], np.float32),
+            "next_observations": np.array([[1], [2], [3], [11], [12]], np.float32),
+            "is_expert": np.array([True, True, False, False, False])}
+    assert E.early_expert_share(data, (1, 2, 3)) == {1: 0.5, 2: 0.5, 3: 0.4}

@@ -1,0 +1,140 @@
+"""Where a td3bc_pp.py run's episodes go: each one's return, length, how it ended, how far it walked, and
+which training data lies near the states it visits.
+
+    python benchmarks/episodes.py RUN [--checkpoint PATH] [--episodes 10] [--expert experts/walker2d_expert.pt]
+
+RUN is a td3bc_pp.py run folder (any TD3 variant). The actor comes from RUN/checkpoint.pt (or --checkpoint,
+e.g. a committed one), the state normalisation from the run's own training split of the dataset its
+config.json names, and episode i starts from env seed seed + 100 + i: the episodes of the run's own
+evaluations, so the returns equal progress.csv's eval/episode_returns at that update. At the steps of --at,
+it prints the share of expert transitions among the --k nearest training states (in normalised units) and the
+distance to the k-th: whether the episode is where the expert's data is, or where only the random data is.
+With --expert, also the mean ‖π(s) − expert(s)‖² along the episode. --json writes all of it.
+"""
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import make_contaminated as M  # noqa: E402
+import td3bc_pp as T  # noqa: E402
+
+
+def nearest_share(X, is_expert, z, k):
+    """(share of expert rows among the k rows of X nearest to z, Euclidean distance to the k-th)."""
+    d = ((X - z) ** 2).sum(1)
+    idx = np.argpartition(d, k - 1)[:k]
+    return float(is_expert[idx].mean()), float(np.sqrt(d[idx].max()))
+
+
+def early_expert_share(data, steps):
+    """{T: share of expert transitions among the dataset's transitions at episode steps < T}. An episode starts
+    where a transition's observation is not the previous transition's next observation."""
+    o, o2, e = data["observations"], data["next_observations"], data["is_expert"]
+    start = np.ones(len(o), bool)
+    start[1:] = np.any(o[1:] != o2[:-1], axis=1)
+    pos = np.arange(len(o)) - np.flatnonzero(start)[np.cumsum(start) - 1]
+    return {t: float(e[pos < t].mean()) for t in steps}
+
+
+def load_run(run, checkpoint):
+    try:
+        with open(os.path.join(run, "config.json")) as f:
+            cfg = json.load(f)
+    except (OSError, ValueError):
+        raise T.UsageError(f"no readable config.json in {run}; pass a td3bc_pp.py run folder")
+    if not isinstance(cfg, dict) or "policy_freq" not in cfg or "diag_size" not in cfg:
+        raise T.UsageError(f"{run} is not a td3bc_pp.py run (its config.json has no policy_freq/diag_size); "
+                           f"pass a run folder that td3bc_pp.py wrote")
+    data, meta = T.load_dataset(cfg["dataset"])
+    train, _ = T.split_data(data, cfg["diag_size"], cfg["top_percent"], cfg["seed"])
+    obs = torch.as_tensor(train["observations"])
+    mean, std = ((obs.mean(0), obs.std(0, correction=0) + 1e-3) if cfg.get("normalize_states", True)
+                 else (torch.zeros(obs.shape[1]), torch.ones(obs.shape[1])))  # as td3bc_pp.py's main
+    env = T.make_env(cfg.get("env_id") or meta["env_id"])
+    actor = T.Actor(obs.shape[1], train["actions"].shape[1], float(env.action_space.high[0]))
+    path = checkpoint or os.path.join(run, "checkpoint.pt")
+    try:
+        ckpt = torch.load(path, weights_only=True, map_location="cpu")
+        actor.load_state_dict(ckpt["actor"])
+    except Exception as e:
+        raise T.UsageError(f"cannot load an actor from '{path}' ({type(e).__name__}); pass --checkpoint with a "
+                           f"td3bc_pp.py checkpoint.pt of this run")
+    X = ((obs - mean) / std).numpy()
+    early = early_expert_share(data, (10, 50))
+    return cfg, env, actor, mean, std, X, train["is_expert"], int(ckpt["step"]), early
+
+
+def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None):
+    cfg, env, actor, mean, std, X, is_expert, step, early = load_run(run, checkpoint)
+    act_expert = M.load_policy(expert)[1] if expert else None
+    out = {"run": run, "update": step, "train_transitions": len(X), "train_expert_share": float(is_expert.mean()),
+           "expert_share_before_step": early, "episodes": []}
+    for i in range(n):
+        o, _ = env.reset(seed=cfg["seed"] + 100 + i)
+        data = getattr(env.unwrapped, "data", None)
+        x0 = float(data.qpos[0]) if data is not None else None
+        ret, t, gaps, near, done = 0.0, 0, [], {}, False
+        while not done:
+            z = (torch.as_tensor(o, dtype=torch.float32) - mean) / std
+            with torch.no_grad():
+                a = actor(z).numpy()
+            if t in at:
+                near[t] = nearest_share(X, is_expert, z.numpy(), k)
+            if act_expert:
+                gaps.append(float(np.sum((a - act_expert(o)) ** 2)))
+            o, r, terminated, truncated, _ = env.step(a)
+            ret, t, done = ret + float(r), t + 1, terminated or truncated
+        out["episodes"].append({"return": ret, "length": t, "ended": "fell" if terminated else "time limit",
+                                "forward": None if x0 is None else float(data.qpos[0]) - x0,
+                                "expert_share_near": {str(s): v[0] for s, v in near.items()},
+                                "distance_kth": {str(s): v[1] for s, v in near.items()},
+                                "gap_to_expert": float(np.mean(gaps)) if gaps else None})
+    return out
+
+
+def main(argv=None):
+    p = T.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", help="a td3bc_pp.py run folder")
+    p.add_argument("--checkpoint", type=str, default=None, help="a checkpoint.pt of that run (default RUN/checkpoint.pt)")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--at", type=int, nargs="+", default=[5, 50, 300, 900], help="steps at which to look at the data nearby")
+    p.add_argument("--k", type=int, default=20, help="nearest training states to count")
+    p.add_argument("--expert", type=str, default=None, help="a policy-v1 file: also the gap to its actions")
+    p.add_argument("--json", type=str, default=None, help="write the numbers here")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.k < 1:
+        raise T.UsageError("--episodes and --k must be >= 1")
+    res = episodes(args.run, args.checkpoint, args.episodes, tuple(args.at), args.k, args.expert)
+    print(f"{args.run}, update {res['update']}: {args.episodes} episodes (env seeds from its seed + 100)")
+    print(f"  training data: {res['train_transitions']:,} transitions, {100 * res['train_expert_share']:.1f} % expert; "
+          + ", ".join(f"at episode steps < {t}: {100 * v:.1f} % expert" for t, v in res["expert_share_before_step"].items()))
+    for i, e in enumerate(res["episodes"]):
+        near = "; ".join(f"t={s}: {v:.2f} expert (k-th at {e['distance_kth'][s]:.2f})"
+                         for s, v in e["expert_share_near"].items())
+        fwd = "" if e["forward"] is None else f", forward {e['forward']:6.2f}"
+        gap = "" if e["gap_to_expert"] is None else f", gap to expert {e['gap_to_expert']:.2f}"
+        print(f"  episode {i}: return {e['return']:8.1f}, {e['length']:4d} steps, {e['ended']}{fwd}{gap}; "
+              f"nearest {args.k}: {near}")
+    for t in args.at:
+        got = [e for e in res["episodes"] if str(t) in e["expert_share_near"]]
+        there = [e for e in got if e["expert_share_near"][str(t)] >= 0.5]
+        print(f"  at step {t}: {len(there)} of {len(got)} episodes still running are among the expert's data "
+              f"(at least half of the nearest {args.k})" + (f", their mean return {np.mean([e['return'] for e in there]):.1f}"
+                                                             if there else ""))
+    if args.json:
+        T.atomic_write(args.json, lambda tmp: T.write_text(tmp, json.dumps(res, indent=1) + "\n"))
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except T.UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
