@@ -9,7 +9,8 @@ config.json names, and episode i starts from env seed seed + 100 + i: the episod
 evaluations, so the returns equal progress.csv's eval/episode_returns at that update. At the steps of --at,
 it prints the share of expert transitions among the --k nearest training states (in normalised units) and the
 distance to the k-th: whether the episode is where the expert's data is, or where only the random data is.
-With --expert, also the mean ‖π(s) − expert(s)‖² along the episode. --json writes all of it.
+With --expert, also the mean ‖π(s) − expert(s)‖² along the episode, and ‖π(s)‖² against ‖expert(s)‖² over its
+first 10 steps. --json writes all of it.
 """
 import argparse
 import json
@@ -79,22 +80,28 @@ def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None
         o, _ = env.reset(seed=cfg["seed"] + 100 + i)
         data = getattr(env.unwrapped, "data", None)
         x0 = float(data.qpos[0]) if data is not None else None
-        ret, t, gaps, near, done = 0.0, 0, [], {}, False
+        ret, t, gaps, near, done, early_a, early_e = 0.0, 0, [], {}, False, [], []
         while not done:
             z = (torch.as_tensor(o, dtype=torch.float32) - mean) / std
             with torch.no_grad():
                 a = actor(z).numpy()
             if t in at:
                 near[t] = nearest_share(X, is_expert, z.numpy(), k)
+            if t < 10:
+                early_a.append(float(np.sum(a ** 2)))
             if act_expert:
-                gaps.append(float(np.sum((a - act_expert(o)) ** 2)))
+                e = act_expert(o)
+                gaps.append(float(np.sum((a - e) ** 2)))
+                early_e += [float(np.sum(e ** 2))] if t < 10 else []
             o, r, terminated, truncated, _ = env.step(a)
             ret, t, done = ret + float(r), t + 1, terminated or truncated
         out["episodes"].append({"return": ret, "length": t, "ended": "fell" if terminated else "time limit",
                                 "forward": None if x0 is None else float(data.qpos[0]) - x0,
                                 "expert_share_near": {str(s): v[0] for s, v in near.items()},
                                 "distance_kth": {str(s): v[1] for s, v in near.items()},
-                                "gap_to_expert": float(np.mean(gaps)) if gaps else None})
+                                "gap_to_expert": float(np.mean(gaps)) if gaps else None,
+                                "action_sq_first10": float(np.mean(early_a)),
+                                "expert_action_sq_first10": float(np.mean(early_e)) if early_e else None})
     return out
 
 
@@ -118,7 +125,8 @@ def main(argv=None):
         near = "; ".join(f"t={s}: {v:.2f} expert (k-th at {e['distance_kth'][s]:.2f})"
                          for s, v in e["expert_share_near"].items())
         fwd = "" if e["forward"] is None else f", forward {e['forward']:6.2f}"
-        gap = "" if e["gap_to_expert"] is None else f", gap to expert {e['gap_to_expert']:.2f}"
+        gap = "" if e["gap_to_expert"] is None else (f", gap to expert {e['gap_to_expert']:.2f}, ‖a‖² in steps 0-9 "
+                                                     f"{e['action_sq_first10']:.2f} (expert's {e['expert_action_sq_first10']:.2f})")
         print(f"  episode {i}: return {e['return']:8.1f}, {e['length']:4d} steps, {e['ended']}{fwd}{gap}; "
               f"nearest {args.k}: {near}")
     for t in args.at:
