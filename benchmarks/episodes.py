@@ -34,13 +34,18 @@ def nearest_share(X, is_expert, z, k):
 
 
 def early_expert_share(data, steps):
-    """{T: share of expert transitions among the dataset's transitions at episode steps < T}. An episode starts
-    where a transition's observation is not the previous transition's next observation."""
+    """({T: share of expert transitions among the dataset's transitions at episode steps < T}, episode counts).
+    An episode starts where a transition's observation is not the previous transition's next observation."""
     o, o2, e = data["observations"], data["next_observations"], data["is_expert"]
     start = np.ones(len(o), bool)
     start[1:] = np.any(o[1:] != o2[:-1], axis=1)
     pos = np.arange(len(o)) - np.flatnonzero(start)[np.cumsum(start) - 1]
-    return {t: float(e[pos < t].mean()) for t in steps}
+    shares = {t: float(e[pos < t].mean()) for t in steps}
+    first = np.flatnonzero(start)
+    lengths = np.diff(np.append(first, len(o)))
+    counts = {"expert_episodes": int(e[first].sum()), "other_episodes": int((~e[first]).sum()),
+              "other_mean_length": float(lengths[~e[first]].mean()) if (~e[first]).any() else None}
+    return shares, counts
 
 
 def load_run(run, checkpoint):
@@ -67,7 +72,7 @@ def load_run(run, checkpoint):
         raise T.UsageError(f"cannot load an actor from '{path}' ({type(e).__name__}); pass --checkpoint with a "
                            f"td3bc_pp.py checkpoint.pt of this run")
     X = ((obs - mean) / std).numpy()
-    early = early_expert_share(data, (10, 50))
+    early = early_expert_share(data, (10, 50))  # (shares, counts)
     return cfg, env, actor, mean, std, X, train["is_expert"], int(ckpt["step"]), early
 
 
@@ -75,7 +80,7 @@ def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None
     cfg, env, actor, mean, std, X, is_expert, step, early = load_run(run, checkpoint)
     act_expert = M.load_policy(expert)[1] if expert else None
     out = {"run": run, "update": step, "train_transitions": len(X), "train_expert_share": float(is_expert.mean()),
-           "expert_share_before_step": early, "episodes": []}
+           "expert_share_before_step": early[0], "dataset_episodes": early[1], "episodes": []}
     for i in range(n):
         o, _ = env.reset(seed=cfg["seed"] + 100 + i)
         data = getattr(env.unwrapped, "data", None)
@@ -121,6 +126,9 @@ def main(argv=None):
     print(f"{args.run}, update {res['update']}: {args.episodes} episodes (env seeds from its seed + 100)")
     print(f"  training data: {res['train_transitions']:,} transitions, {100 * res['train_expert_share']:.1f} % expert; "
           + ", ".join(f"at episode steps < {t}: {100 * v:.1f} % expert" for t, v in res["expert_share_before_step"].items()))
+    c = res["dataset_episodes"]
+    print(f"  dataset episodes: {c['expert_episodes']:,} expert, {c['other_episodes']:,} others"
+          + (f" of {c['other_mean_length']:.1f} steps on average" if c["other_mean_length"] else ""))
     for i, e in enumerate(res["episodes"]):
         near = "; ".join(f"t={s}: {v:.2f} expert (k-th at {e['distance_kth'][s]:.2f})"
                          for s, v in e["expert_share_near"].items())

@@ -553,4 +553,5 @@ def test_episodes_py_nearest_data_and_early_share_by_hand():
     data = {"observations": np.array([[0], [1], [2], [10], [11]], np.float32),
             "next_observations": np.array([[1], [2], [3], [11], [12]], np.float32),
             "is_expert": np.array([True, True, False, False, False])}
-    assert E.early_expert_share(data, (1, 2, 3)) == {1: 0.5, 2: 0.5, 3: 0.4}
+    assert E.early_expert_share(data, (1, 2, 3)) == ({1: 0.5, 2: 0.5, 3: 0.4},
+                                                     {"expert_episodes": 1, "other_episodes": 1, "other_mean_length": 2.0})
