@@ -212,7 +212,7 @@ def plot_long(groups, experts, plot_dir, long_after, until, curve):
         _updates_axis(ax, FuncFormatter)
         ax.legend(fontsize=7, loc="lower left")
     os.makedirs(plot_dir, exist_ok=True)
-    path = os.path.join(plot_dir, "curves_past_150k.png" if long_after == 150_000 else f"curves_past_{long_after}.png")
+    path = os.path.join(plot_dir, f"curves_past_{long_after // 1000}k.png")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
