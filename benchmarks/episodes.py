@@ -13,6 +13,7 @@ With --expert, also the mean ‖π(s) − expert(s)‖² along the episode, and 
 first 10 steps. --json writes all of it.
 """
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -48,6 +49,21 @@ def early_expert_share(data, steps):
     return shares, counts
 
 
+@dataclasses.dataclass
+class Run:
+    """What a replay needs of a run: its config, env and actor at the checkpoint's update, the state
+    normalisation, the normalised training states with their expert labels, and the dataset's early shares."""
+    cfg: dict
+    env: object
+    actor: torch.nn.Module
+    mean: torch.Tensor
+    std: torch.Tensor
+    X: np.ndarray
+    is_expert: np.ndarray
+    step: int
+    early: tuple  # early_expert_share's (shares, counts)
+
+
 def load_run(run, checkpoint):
     try:
         with open(os.path.join(run, "config.json")) as f:
@@ -72,34 +88,34 @@ def load_run(run, checkpoint):
         raise T.UsageError(f"cannot load an actor from '{path}' ({type(e).__name__}); pass --checkpoint with a "
                            f"td3bc_pp.py checkpoint.pt of this run")
     X = ((obs - mean) / std).numpy()
-    early = early_expert_share(data, (10, 50))  # (shares, counts)
-    return cfg, env, actor, mean, std, X, train["is_expert"], int(ckpt["step"]), early
+    return Run(cfg, env, actor, mean, std, X, train["is_expert"], int(ckpt["step"]), early_expert_share(data, (10, 50)))
 
 
 def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None):
-    cfg, env, actor, mean, std, X, is_expert, step, early = load_run(run, checkpoint)
+    r = load_run(run, checkpoint)
     act_expert = M.load_policy(expert)[1] if expert else None
-    out = {"run": run, "update": step, "train_transitions": len(X), "train_expert_share": float(is_expert.mean()),
-           "expert_share_before_step": early[0], "dataset_episodes": early[1], "episodes": []}
+    out = {"run": run, "update": r.step, "train_transitions": len(r.X), "train_expert_share": float(r.is_expert.mean()),
+           "expert_share_before_step": r.early[0], "dataset_episodes": r.early[1], "episodes": []}
+    env = r.env
     for i in range(n):
-        o, _ = env.reset(seed=cfg["seed"] + 100 + i)
+        o, _ = env.reset(seed=r.cfg["seed"] + 100 + i)
         data = getattr(env.unwrapped, "data", None)
         x0 = float(data.qpos[0]) if data is not None else None
         ret, t, gaps, near, done, early_a, early_e = 0.0, 0, [], {}, False, [], []
         while not done:
-            z = (torch.as_tensor(o, dtype=torch.float32) - mean) / std
+            z = (torch.as_tensor(o, dtype=torch.float32) - r.mean) / r.std
             with torch.no_grad():
-                a = actor(z).numpy()
+                a = r.actor(z).numpy()
             if t in at:
-                near[t] = nearest_share(X, is_expert, z.numpy(), k)
+                near[t] = nearest_share(r.X, r.is_expert, z.numpy(), k)
             if t < 10:
                 early_a.append(float(np.sum(a ** 2)))
             if act_expert:
                 e = act_expert(o)
                 gaps.append(float(np.sum((a - e) ** 2)))
                 early_e += [float(np.sum(e ** 2))] if t < 10 else []
-            o, r, terminated, truncated, _ = env.step(a)
-            ret, t, done = ret + float(r), t + 1, terminated or truncated
+            o, reward, terminated, truncated, _ = env.step(a)
+            ret, t, done = ret + float(reward), t + 1, terminated or truncated
         out["episodes"].append({"return": ret, "length": t, "ended": "fell" if terminated else "time limit",
                                 "forward": None if x0 is None else float(data.qpos[0]) - x0,
                                 "expert_share_near": {str(s): v[0] for s, v in near.items()},

@@ -831,12 +831,37 @@ def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
         RR.build_report(str(long), plots=False, long_folders=[str(long)])
 
 
-def test_report_past_150k_figure(tmp_path):
+def test_report_past_150k_figure(tmp_path, monkeypatch):
+    """Issue 22's figure: per (task, setting) one panel with the seed mean over the seeds evaluated at each update
+    (a seed that stopped earlier leaves the mean), the min–max band, each seed thin and labelled at its last
+    evaluation, the 150k line, and the x axis to 500k. The drawn data is read back from the figure."""
     pytest.importorskip("matplotlib")
+    import matplotlib.figure
+    drawn, save = [], matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k)))
     long = tmp_path / "long"
-    write_long_run(long, "s0", [(10_000 * (i + 1), 90.0 - i, 1, 1, 1, 1, 1, 1, 1, (3600.0,)) for i in range(20)])
+    s0 = [90.0 - i for i in range(20)]  # 10k ... 200k
+    s1 = [80.0 + (i % 2) for i in range(16)]  # 10k ... 160k
+    write_long_run(long, "s0", [(10_000 * (i + 1), v, 1, 1, 1, 1, 1, 1, 1, (3600.0,)) for i, v in enumerate(s0)])
+    write_long_run(long, "s1", [(10_000 * (i + 1), v, 1, 1, 1, 1, 1, 1, 1, (3600.0,)) for i, v in enumerate(s1)])
     out = tmp_path / "out"
     md, pngs, _ = RR.build_report(str(long), md_path=str(out / "r.md"), plot_dir=str(out / "plots"))
     fig = str(out / "plots" / "curves_past_150k.png")
     assert fig in pngs and os.path.getsize(fig) > 0
     assert "(plots/curves_past_150k.png)" in md.split("## Past 150k updates", 1)[1].split("\n## ", 1)[0]
+    (ax,) = [ax for f in drawn if any("past 150k" in a.get_title() for a in f.axes) for ax in f.axes]
+    assert ax.get_title() == "walker2d ER7: past 150k updates"
+    steps = [10_000 * (i + 1) for i in range(20)]
+    both = [(a + b) / 2 for a, b in zip(s0, s1)] + s0[16:]  # s1 stops at 160k: the mean is s0 alone after it
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    (mean,) = [ln for label, ln in lines.items() if label.endswith(": mean")]
+    assert list(mean.get_xdata()) == steps and list(mean.get_ydata()) == pytest.approx(both)
+    thin = sorted((list(ln.get_xdata()), list(ln.get_ydata())) for ln in ax.get_lines() if ln.get_linewidth() == 0.7)
+    assert thin == sorted([(steps, s0), (steps[:16], s1)])
+    band = {tuple(v) for c in ax.collections for p in c.get_paths() for v in p.vertices}
+    lo = [min(a, b) for a, b in zip(s0, s1)] + s0[16:]
+    hi = [max(a, b) for a, b in zip(s0, s1)] + s0[16:]
+    assert all((x, y) in band for x, y in zip(steps, lo)) and all((x, y) in band for x, y in zip(steps, hi))
+    assert any(list(ln.get_xdata()) == [150_000, 150_000] for ln in ax.get_lines())  # the study's length
+    assert ax.get_xlim()[1] == pytest.approx(500_000 * 1.03)
+    assert sorted((t.get_text(), t.xy) for t in ax.texts) == [("s0", (200_000, s0[-1])), ("s1", (160_000, s1[-1]))]
