@@ -251,6 +251,7 @@ def collapse(cell):
 LONG_AFTER = 150_000  # the study's length: the "past 150k" section covers runs that go beyond it
 LONG_UNTIL = 500_000  # issue 22's length: the figure's axis reaches it, so a run's remaining part shows as a gap
 HELD, FALL_POINTS = 3, 30.0  # issue 22: a drop of > 30 points from a plateau that lasts >= 3 evaluations
+FAILED_BELOW = 50.0  # an evaluation episode "failed" below half the reference expert's normalised score
 FALL_RULE = (f"a plateau is a level a run held for {HELD} consecutive evaluations (the lowest of the {HELD}); a fall is "
              f"a later stretch of {HELD} consecutive evaluations that all lie more than {FALL_POINTS:g} points below "
              f"an earlier, non-overlapping plateau (its drop: plateau minus the highest of the {HELD})")
@@ -293,6 +294,17 @@ def run_label(r):
     return f"{R.VARIANTS[r.variant].name} {r.task} {r.setting} s{r.seed}"
 
 
+def failed_episodes(r, below=FAILED_BELOW):
+    """(episodes scoring below `below`, episodes) over the evaluations after LONG_AFTER, each episode's return
+    normalised with the dataset's reference scores (config.json); None without episodes or reference scores."""
+    meta = (r.config or {}).get("dataset_metadata") or {}
+    if "ref_min_score" not in meta or "ref_max_score" not in meta:
+        return None
+    lo, hi = float(meta["ref_min_score"]), float(meta["ref_max_score"])
+    eps = [100 * (e - lo) / (hi - lo) for row in r.rows if row["step"] > LONG_AFTER for e in row.get(EPISODES, ())]
+    return (sum(v < below for v in eps), len(eps)) if eps else None
+
+
 def long_runs(runs, last=5):
     """Rows of the "past 150k" table, one per run of past(runs)."""
     out = []
@@ -304,9 +316,11 @@ def long_runs(runs, last=5):
         _, worst_after, _ = held_levels([s for s, _ in after], [v for _, v in after])
         fell = drop is not None and drop[0] > FALL_POINTS
         goal = f" of {fmt_steps(planned(r))}" if planned(r) and planned(r) > steps[-1] else ""
+        failed = failed_episodes(r)
         out.append([run_label(r), fmt_steps(steps[-1]) + goal,
                     f"{m:.1f} ± {sd:.1f}", f"{plateau[0]:.1f} @ {fmt_steps(plateau[1])}" if plateau else DASH,
                     f"{worst_after[0]:.1f} @ {fmt_steps(worst_after[1])}" if worst_after else DASH,
+                    f"{failed[0]} of {failed[1]} ({100 * failed[0] / failed[1]:.1f} %)" if failed else DASH,
                     DASH if drop is None else f"{drop[0]:.1f} ({fmt_steps(drop[1])} → {fmt_steps(drop[2])})",
                     "**fall**" if fell else "no fall" + (" so far" if goal else "")])
     return out
@@ -555,9 +569,12 @@ def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_sc
         md += ["", f"## Past {fmt_steps(LONG_AFTER)} updates", "",
                f"Runs that went beyond {fmt_steps(LONG_AFTER)} updates or were started for more (updates: reached of "
                f"planned), each seed on its own. Final 5: mean ± population "
-               f"std of the last 5 evaluations. Rule: {FALL_RULE}. Steps name a window's first evaluation.", "",
+               f"std of the last 5 evaluations. Episodes < {FAILED_BELOW:g}: evaluation episodes after "
+               f"{fmt_steps(LONG_AFTER)} whose own normalised score is below {FAILED_BELOW:g}, of all its episodes "
+               f"there. Rule: {FALL_RULE}. Steps name a window's first evaluation.", "",
                table(["Run", "Updates", "Final 5", f"Plateau (held {HELD})", f"Worst {HELD} after {fmt_steps(LONG_AFTER)}",
-                      "Largest drop (plateau → stretch)", "Verdict"], long_runs(beyond)), ""]
+                      f"Episodes < {FAILED_BELOW:g} after {fmt_steps(LONG_AFTER)}", "Largest drop (plateau → stretch)",
+                      "Verdict"], long_runs(beyond)), ""]
         at_fall = fall_diagnostics(beyond)
         md += ["### At the fall", "", f"Each fallen run's plateau window and fall stretch: means over the {HELD} "
                f"evaluations of each; episodes: lowest – highest return of their episodes (how many). Q of the "

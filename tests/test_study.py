@@ -773,7 +773,7 @@ def test_report_past_150k_section(tmp_path):
     # held from 40k; after 150k the windows start at 160k: maxima of (92, 50, 55), (50, 55, 40), (55, 40, 85)
     # -> worst 55 at 170k; the largest drop: 91 - 55 = 36, from the 40k plateau to the 170k stretch
     assert rows["TD3BC++ walker2d ER7 s0"] == ["200k", "64.4 ± 20.4", "91.0 @ 40k", "55.0 @ 170k",
-                                               "36.0 (40k → 170k)", "**fall**"]
+                                               "—", "36.0 (40k → 170k)", "**fall**"]  # no episodes written: —
     assert rows["TD3BC++ walker2d ER7 s2"][-1] == "no fall" and rows["TD3BC++ walker2d ER7 s2"][0] == "180k"
 
 
@@ -783,7 +783,8 @@ def write_long_run(folder, name, rows, total=500_000):
     run = folder / name
     run.mkdir(parents=True)
     (run / "config.json").write_text(json.dumps({"algo": "TD3BC++", "seed": int(name[-1]), "total_updates": total,
-                                                 "dataset_metadata": {"task": "walker2d", "ratio": 0.7}}))
+                                                 "dataset_metadata": {"task": "walker2d", "ratio": 0.7, "ref_min_score": 400.0,
+                                                                      "ref_max_score": 4400.0}}))
     head = ["step", "eval/normalized_score", "losses/critic", "diag/q_expert_mean", "diag/q_nonexpert_mean",
             "diag/grad_norm_policy_nonexpert", "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
             "cr/weight_mean", "eval/episode_returns"]
@@ -806,7 +807,10 @@ def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
     rows = [(10_000 * (i + 1), v, 10.0 * (i + 1), 300.0 + i, 100.0 - i, 5.0 + i, 0.1, 1.0 + i, 0.5,
              (v * 40 - 100, v * 40 + 100)) for i, v in enumerate(scores)]
     write_long_run(long, "s0", rows)
-    write_long_run(long, "s1", [(10_000 * (i + 1), 90.0, 1, 1, 1, 1, 1, 1, 1, (3600.0,)) for i in range(16)])
+    # s1's episodes: normalised (return - 400) / 40 (reference scores 400 and 4400); at 160k, the only evaluation
+    # after 150k, 80, 49.975 and 50.025: one episode below 50
+    write_long_run(long, "s1", [(10_000 * (i + 1), 90.0, 1, 1, 1, 1, 1, 1, 1,
+                                 (3600.0,) if i < 15 else (3600.0, 2399.0, 2401.0)) for i in range(16)])
     md, pngs, _ = RR.build_report(str(study), plots=False, long_folders=[str(long)])
     # Table 1 holds the study's run only: its score is the mean of its 3 evaluations, 87.0
     assert section_rows(md, "Table 1: normalised score")[("walker2d", "ER7")][0].startswith("87.0 ± ")
@@ -818,6 +822,8 @@ def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
     assert table["TD3BC++ walker2d ER7 s0"][:2] == ["110k of 500k", "63.2 ± 22.6"]
     assert table["TD3BC++ walker2d ER7 s0"][-2:] == ["41.0 (30k → 80k)", "**fall**"]  # 91 - max(50, 40, 45)
     assert table["TD3BC++ walker2d ER7 s1"][0] == "160k of 500k" and table["TD3BC++ walker2d ER7 s1"][-1] == "no fall so far"
+    # episodes below 50 after 150k: s1 1 of its 3 at 160k (the 30 episodes of 10k ... 150k do not count); s0 none there
+    assert table["TD3BC++ walker2d ER7 s1"][4] == "1 of 3 (33.3 %)" and table["TD3BC++ walker2d ER7 s0"][4] == "—"
     assert len(table) == 2
     at = {ln.split("|")[2].strip(): [c.strip() for c in ln.strip().strip("|").split("|")[2:]]
           for ln in part.split("### At the fall", 1)[1].splitlines() if ln.startswith("| TD3BC++")}
