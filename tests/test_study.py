@@ -4,8 +4,11 @@ The expected commands are written out from the issue's variant list, and the exp
 are computed by hand from the hand-written progress.csv values, not by calling the code under test.
 """
 import csv
+import glob
 import json
 import os
+import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -335,6 +338,25 @@ def test_export_is_a_small_study_the_report_reads(tiny_study, tmp_path):
     again = run_cli("report.py", str(out), "--export", str(dest))
     assert again.returncode == 2 and "exists and is not empty" in again.stderr and len(again.stderr.splitlines()) == 1
     assert not list((tmp_path / "committed").glob("*.tmp"))
+
+
+@pytest.mark.parametrize("page", ["docs/results.md", "docs/results/long/report.md"])
+def test_committed_pages_are_what_report_py_makes_of_the_committed_runs(page, tmp_path, monkeypatch, capsys):
+    """Every number on the results pages comes from the committed run files: the command on a page's
+    "Written by" line, run again on them (into a scratch folder), writes the same page, line for line."""
+    pytest.importorskip("matplotlib")
+    monkeypatch.chdir(ROOT)
+    with open(page) as f:
+        committed = f.read()
+    command = re.search(r"Written by `python benchmarks/report\.py ([^`]*)`", committed).group(1)
+    argv = [a for arg in shlex.split(command) for a in (sorted(glob.glob(arg)) if "*" in arg else [arg])]
+    assert "--no-dataset-files" in argv  # else the page would depend on dataset files that are not committed
+    for flag in ("--md", "--plots"):  # the same paths below tmp_path, so the figure links read the same
+        i = argv.index(flag) + 1
+        argv[i] = str(tmp_path / argv[i])
+    assert RR.main(argv) == 0
+    with open(tmp_path / page) as f:
+        assert f.read().replace(f"{tmp_path}{os.sep}", "") == committed
 
 
 @pytest.mark.skipif(not os.path.isdir(os.path.join(ROOT, ".git")) or shutil.which("git") is None,
