@@ -1,7 +1,7 @@
 """Where a td3bc_pp.py run's episodes go: each one's return, length, how it ended, how far it walked, and
 which training data lies near the states it visits.
 
-    python benchmarks/episodes.py RUN [--checkpoint PATH] [--episodes 10] [--expert experts/walker2d_expert.pt]
+    python benchmarks/episodes.py RUN [--checkpoint PATH] [--episodes 10] [--expert experts/walker2d_expert.pt [--expert-steps N]]
 
 RUN is a td3bc_pp.py run folder (any TD3 variant). The actor comes from RUN/checkpoint.pt (or --checkpoint,
 e.g. a committed one), the state normalisation from the run's own training split of the dataset its
@@ -10,7 +10,8 @@ evaluations, so the returns equal progress.csv's eval/episode_returns at that up
 it prints the share of expert transitions among the --k nearest training states (in normalised units) and the
 distance to the k-th: whether the episode is where the expert's data is, or where only the random data is.
 With --expert, also the mean ‖π(s) − expert(s)‖² along the episode, and ‖π(s)‖² against ‖expert(s)‖² over its
-first 10 steps. --json writes all of it.
+first 10 steps; with --expert-steps N, the expert acts for each episode's first N steps and the policy after
+them (does the policy walk once it is past the start?). --json writes all of it.
 """
 import argparse
 import dataclasses
@@ -91,17 +92,19 @@ def load_run(run, checkpoint):
     return Run(cfg, env, actor, mean, std, X, train["is_expert"], int(ckpt["step"]), early_expert_share(data, (10, 50)))
 
 
-def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None):
+def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None, expert_steps=0):
+    if expert_steps and not expert:
+        raise T.UsageError("--expert-steps needs --expert: pass the policy file that acts for the first steps")
     r = load_run(run, checkpoint)
     act_expert = M.load_policy(expert)[1] if expert else None
-    out = {"run": run, "update": r.step, "train_transitions": len(r.X), "train_expert_share": float(r.is_expert.mean()),
-           "expert_share_before_step": r.early[0], "dataset_episodes": r.early[1], "episodes": []}
+    out = {"run": run, "update": r.step, "expert_steps": expert_steps, "train_transitions": len(r.X),
+           "train_expert_share": float(r.is_expert.mean()), "expert_share_before_step": r.early[0], "dataset_episodes": r.early[1], "episodes": []}
     env = r.env
     for i in range(n):
         o, _ = env.reset(seed=r.cfg["seed"] + 100 + i)
         data = getattr(env.unwrapped, "data", None)
         x0 = float(data.qpos[0]) if data is not None else None
-        ret, t, gaps, near, done, early_a, early_e = 0.0, 0, [], {}, False, [], []
+        ret, ret_policy, t, gaps, near, done, early_a, early_e = 0.0, 0.0, 0, [], {}, False, [], []
         while not done:
             z = (torch.as_tensor(o, dtype=torch.float32) - r.mean) / r.std
             with torch.no_grad():
@@ -112,11 +115,13 @@ def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None
                 early_a.append(float(np.sum(a ** 2)))
             if act_expert:
                 e = act_expert(o)
-                gaps.append(float(np.sum((a - e) ** 2)))
+                gaps += [float(np.sum((a - e) ** 2))] if t >= expert_steps else []  # on the policy's own steps
                 early_e += [float(np.sum(e ** 2))] if t < 10 else []
+                a = e if t < expert_steps else a
             o, reward, terminated, truncated, _ = env.step(a)
+            ret_policy += float(reward) if t >= expert_steps else 0.0
             ret, t, done = ret + float(reward), t + 1, terminated or truncated
-        out["episodes"].append({"return": ret, "length": t, "ended": "fell" if terminated else "time limit",
+        out["episodes"].append({"return": ret, "return_policy_steps": ret_policy, "length": t, "ended": "fell" if terminated else "time limit",
                                 "forward": None if x0 is None else float(data.qpos[0]) - x0,
                                 "expert_share_near": {str(s): v[0] for s, v in near.items()},
                                 "distance_kth": {str(s): v[1] for s, v in near.items()},
@@ -134,12 +139,16 @@ def main(argv=None):
     p.add_argument("--at", type=int, nargs="+", default=[5, 50, 300, 900], help="steps at which to look at the data nearby")
     p.add_argument("--k", type=int, default=20, help="nearest training states to count")
     p.add_argument("--expert", type=str, default=None, help="a policy-v1 file: also the gap to its actions")
+    p.add_argument("--expert-steps", type=int, default=0, metavar="N",
+                   help="the --expert policy acts for each episode's first N steps, the run's policy after them")
     p.add_argument("--json", type=str, default=None, help="write the numbers here")
     args = p.parse_args(argv)
-    if args.episodes < 1 or args.k < 1:
-        raise T.UsageError("--episodes and --k must be >= 1")
-    res = episodes(args.run, args.checkpoint, args.episodes, tuple(args.at), args.k, args.expert)
-    print(f"{args.run}, update {res['update']}: {args.episodes} episodes (env seeds from its seed + 100)")
+    if args.episodes < 1 or args.k < 1 or args.expert_steps < 0:
+        raise T.UsageError("--episodes and --k must be >= 1, --expert-steps >= 0")
+    res = episodes(args.run, args.checkpoint, args.episodes, tuple(args.at), args.k, args.expert, args.expert_steps)
+    print(f"{args.run}, update {res['update']}: {args.episodes} episodes (env seeds from its seed + 100)"
+          + (f", the expert acting for the first {args.expert_steps} step{'s' * (args.expert_steps > 1)}"
+             if args.expert_steps else ""))
     print(f"  training data: {res['train_transitions']:,} transitions, {100 * res['train_expert_share']:.1f} % expert; "
           + ", ".join(f"at episode steps < {t}: {100 * v:.1f} % expert" for t, v in res["expert_share_before_step"].items()))
     c = res["dataset_episodes"]

@@ -543,6 +543,38 @@ def test_episodes_py_replays_the_runs_own_evaluation(dataset, tmp_path):
         E.episodes(str(tmp_path / "other"))
 
 
+def test_episodes_py_expert_steps_hand_over_after_n_steps(dataset, tmp_path):
+    """--expert-steps N: the expert acts for each episode's first N steps, the run's actor after them (a
+    hand-written loop of the same episodes); N = 0 is the run's own evaluation, N past the end the expert's."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import episodes as E
+    d = run(dataset, tmp_path, "r", "--total-updates", "20", "--eval-every", "20", "--save-every", "20",
+            "--eval-episodes", "2")
+    x = run(dataset, tmp_path, "x", "--total-updates", "20", "--eval-every", "20", "--seed", "7")
+    expert = os.path.join(x, "policy.pt")  # another policy-v1 file of the same env stands in for the expert
+    act_x = E.M.load_policy(expert)[1]  # make_contaminated.load_policy, as episodes.py reads it
+    r = E.load_run(d, None)
+    for n_expert in (0, 3, 10**6):
+        got = E.episodes(d, n=2, at=(), k=1, expert=expert, expert_steps=n_expert)
+        assert got["expert_steps"] == n_expert
+        for i, e in enumerate(got["episodes"]):
+            o, _ = r.env.reset(seed=r.cfg["seed"] + 100 + i)
+            ret, ret_policy, t, done = 0.0, 0.0, 0, False
+            while not done:
+                if t < n_expert:
+                    a = act_x(o)
+                else:
+                    with torch.no_grad():
+                        a = r.actor((torch.as_tensor(o, dtype=torch.float32) - r.mean) / r.std).numpy()
+                o, rew, term, trunc, _ = r.env.step(a)
+                ret, ret_policy, t, done = ret + rew, ret_policy + (rew if t >= n_expert else 0.0), t + 1, term or trunc
+            assert (e["return"], e["return_policy_steps"], e["length"]) == (ret, ret_policy, t)
+            if n_expert >= t:
+                assert e["gap_to_expert"] is None  # no step of the run's own policy to compare
+    with pytest.raises(T.UsageError, match="--expert-steps needs --expert"):
+        E.episodes(d, n=1, expert_steps=5)
+
+
 def test_episodes_py_nearest_data_and_early_share_by_hand():
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import episodes as E
