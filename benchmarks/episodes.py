@@ -9,8 +9,8 @@ config.json names, and episode i starts from env seed seed + 100 + i: the episod
 evaluations, so the returns equal progress.csv's eval/episode_returns at that update. At the steps of --at,
 it prints the share of expert transitions among the --k nearest training states (in normalised units) and the
 distance to the k-th: whether the episode is where the expert's data is, or where only the random data is.
-With --expert, also the mean ‖π(s) − expert(s)‖² along the episode, and ‖π(s)‖² against ‖expert(s)‖² over its
-first 10 steps; with --expert-steps N, the expert acts for each episode's first N steps and the policy after
+With --expert, also the mean ‖π(s) − expert(s)‖² along the episode, ‖π(s)‖² against ‖expert(s)‖² over its
+first 10 steps, and the run's critic Q1 of the policy's and of the expert's first action; with --expert-steps N, the expert acts for each episode's first N steps and the policy after
 them (does the policy walk once it is past the start?). --json writes all of it.
 """
 import argparse
@@ -52,11 +52,12 @@ def early_expert_share(data, steps):
 
 @dataclasses.dataclass
 class Run:
-    """What a replay needs of a run: its config, env and actor at the checkpoint's update, the state
+    """What a replay needs of a run: its config, env, actor and critic at the checkpoint's update, the state
     normalisation, the normalised training states with their expert labels, and the dataset's early shares."""
     cfg: dict
     env: object
     actor: torch.nn.Module
+    critic: torch.nn.Module
     mean: torch.Tensor
     std: torch.Tensor
     X: np.ndarray
@@ -81,15 +82,17 @@ def load_run(run, checkpoint):
                  else (torch.zeros(obs.shape[1]), torch.ones(obs.shape[1])))  # as td3bc_pp.py's main
     env = T.make_env(cfg.get("env_id") or meta["env_id"])
     actor = T.Actor(obs.shape[1], train["actions"].shape[1], float(env.action_space.high[0]))
+    critic = T.Critic(obs.shape[1], train["actions"].shape[1])
     path = checkpoint or os.path.join(run, "checkpoint.pt")
     try:
         ckpt = torch.load(path, weights_only=True, map_location="cpu")
         actor.load_state_dict(ckpt["actor"])
+        critic.load_state_dict(ckpt["critic"])
     except Exception as e:
-        raise T.UsageError(f"cannot load an actor from '{path}' ({type(e).__name__}); pass --checkpoint with a "
-                           f"td3bc_pp.py checkpoint.pt of this run")
+        raise T.UsageError(f"cannot load an actor and critic from '{path}' ({type(e).__name__}); pass --checkpoint "
+                           f"with a td3bc_pp.py checkpoint.pt of this run")
     X = ((obs - mean) / std).numpy()
-    return Run(cfg, env, actor, mean, std, X, train["is_expert"], int(ckpt["step"]), early_expert_share(data, (10, 50)))
+    return Run(cfg, env, actor, critic, mean, std, X, train["is_expert"], int(ckpt["step"]), early_expert_share(data, (10, 50)))
 
 
 def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None, expert_steps=0):
@@ -104,7 +107,7 @@ def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None
         o, _ = env.reset(seed=r.cfg["seed"] + 100 + i)
         data = getattr(env.unwrapped, "data", None)
         x0 = float(data.qpos[0]) if data is not None else None
-        ret, ret_policy, t, gaps, near, done, early_a, early_e = 0.0, 0.0, 0, [], {}, False, [], []
+        ret, ret_policy, t, gaps, near, done, early_a, early_e, q_first = 0.0, 0.0, 0, [], {}, False, [], [], None
         while not done:
             z = (torch.as_tensor(o, dtype=torch.float32) - r.mean) / r.std
             with torch.no_grad():
@@ -115,6 +118,9 @@ def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None
                 early_a.append(float(np.sum(a ** 2)))
             if act_expert:
                 e = act_expert(o)
+                if t == 0:  # does the critic rank the expert's first action above the policy's own?
+                    with torch.no_grad():
+                        q_first = [float(r.critic(z, torch.as_tensor(b, dtype=torch.float32))[0]) for b in (a, e)]
                 gaps += [float(np.sum((a - e) ** 2))] if t >= expert_steps else []  # on the policy's own steps
                 early_e += [float(np.sum(e ** 2))] if t < 10 else []
                 a = e if t < expert_steps else a
@@ -127,7 +133,8 @@ def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None
                                 "distance_kth": {str(s): v[1] for s, v in near.items()},
                                 "gap_to_expert": float(np.mean(gaps)) if gaps else None,
                                 "action_sq_first10": float(np.mean(early_a)),
-                                "expert_action_sq_first10": float(np.mean(early_e)) if early_e else None})
+                                "expert_action_sq_first10": float(np.mean(early_e)) if early_e else None,
+                                "q1_first_action": None if q_first is None else dict(zip(("policy", "expert"), q_first))})
     return out
 
 
@@ -168,6 +175,11 @@ def main(argv=None):
         print(f"  at step {t}: {len(there)} of {len(got)} episodes still running are among the expert's data "
               f"(at least half of the nearest {args.k})" + (f", their mean return {np.mean([e['return'] for e in there]):.1f}"
                                                              if there else ""))
+    q = [e["q1_first_action"] for e in res["episodes"] if e["q1_first_action"]]
+    if q:
+        print(f"  the run's critic at each episode's first state: Q1 of the policy's action {np.mean([v['policy'] for v in q]):.1f}, "
+              f"of the expert's {np.mean([v['expert'] for v in q]):.1f} (means); the expert's action ranked higher in "
+              f"{sum(v['expert'] > v['policy'] for v in q)} of {len(q)}")
     if args.json:
         T.atomic_write(args.json, lambda tmp: T.write_text(tmp, json.dumps(res, indent=1) + "\n"))
     return 0

@@ -569,6 +569,12 @@ def test_episodes_py_expert_steps_hand_over_after_n_steps(dataset, tmp_path):
                 o, rew, term, trunc, _ = r.env.step(a)
                 ret, ret_policy, t, done = ret + rew, ret_policy + (rew if t >= n_expert else 0.0), t + 1, term or trunc
             assert (e["return"], e["return_policy_steps"], e["length"]) == (ret, ret_policy, t)
+            o, _ = r.env.reset(seed=r.cfg["seed"] + 100 + i)  # the critic's Q1 of both first actions
+            z = (torch.as_tensor(o, dtype=torch.float32) - r.mean) / r.std
+            with torch.no_grad():
+                q1 = [float(r.critic.q1(torch.cat([z, b])).squeeze()) for b in
+                      (r.actor(z), torch.as_tensor(act_x(o), dtype=torch.float32))]
+            assert e["q1_first_action"] == pytest.approx(dict(policy=q1[0], expert=q1[1]), rel=1e-6)
             if n_expert >= t:
                 assert e["gap_to_expert"] is None  # no step of the run's own policy to compare
     with pytest.raises(T.UsageError, match="--expert-steps needs --expert"):
