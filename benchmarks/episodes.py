@@ -1,7 +1,8 @@
 """Where a td3bc_pp.py run's episodes go: each one's return, length, how it ended, how far it walked, and
 which training data lies near the states it visits.
 
-    python benchmarks/episodes.py RUN [--checkpoint PATH] [--episodes 10] [--expert experts/walker2d_expert.pt [--expert-steps N]]
+    python benchmarks/episodes.py RUN [--checkpoint PATH] [--episodes 10]
+        [--expert experts/walker2d_expert.pt [--expert-steps N]]
 
 RUN is a td3bc_pp.py run folder (any TD3 variant). The actor comes from RUN/checkpoint.pt (or --checkpoint,
 e.g. a committed one), the state normalisation from the run's own training split of the dataset its
@@ -10,8 +11,9 @@ evaluations, so the returns equal progress.csv's eval/episode_returns at that up
 it prints the share of expert transitions among the --k nearest training states (in normalised units) and the
 distance to the k-th: whether the episode is where the expert's data is, or where only the random data is.
 With --expert, also the mean ‖π(s) − expert(s)‖² along the episode, ‖π(s)‖² against ‖expert(s)‖² over its
-first 10 steps, and the run's critic Q1 of the policy's and of the expert's first action; with --expert-steps N, the expert acts for each episode's first N steps and the policy after
-them (does the policy walk once it is past the start?). --json writes all of it.
+first 10 steps, and the run's critic Q1 of the policy's and of the expert's first action; with --expert-steps N,
+the expert acts for each episode's first N steps and the policy after them (does the policy walk once it is
+past the start?). --json writes all of it.
 """
 import argparse
 import dataclasses
@@ -92,7 +94,8 @@ def load_run(run, checkpoint):
         raise T.UsageError(f"cannot load an actor and critic from '{path}' ({type(e).__name__}); pass --checkpoint "
                            f"with a td3bc_pp.py checkpoint.pt of this run")
     X = ((obs - mean) / std).numpy()
-    return Run(cfg, env, actor, critic, mean, std, X, train["is_expert"], int(ckpt["step"]), early_expert_share(data, (10, 50)))
+    return Run(cfg, env, actor, critic, mean, std, X, train["is_expert"], int(ckpt["step"]),
+               early_expert_share(data, (10, 50)))
 
 
 def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None, expert_steps=0):
@@ -101,7 +104,8 @@ def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None
     r = load_run(run, checkpoint)
     act_expert = M.load_policy(expert)[1] if expert else None
     out = {"run": run, "update": r.step, "expert_steps": expert_steps, "train_transitions": len(r.X),
-           "train_expert_share": float(r.is_expert.mean()), "expert_share_before_step": r.early[0], "dataset_episodes": r.early[1], "episodes": []}
+           "train_expert_share": float(r.is_expert.mean()), "expert_share_before_step": r.early[0],
+           "dataset_episodes": r.early[1], "episodes": []}
     env = r.env
     for i in range(n):
         o, _ = env.reset(seed=r.cfg["seed"] + 100 + i)
@@ -127,7 +131,8 @@ def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None
             o, reward, terminated, truncated, _ = env.step(a)
             ret_policy += float(reward) if t >= expert_steps else 0.0
             ret, t, done = ret + float(reward), t + 1, terminated or truncated
-        out["episodes"].append({"return": ret, "return_policy_steps": ret_policy, "length": t, "ended": "fell" if terminated else "time limit",
+        out["episodes"].append({"return": ret, "return_policy_steps": ret_policy, "length": t,
+                                "ended": "fell" if terminated else "time limit",
                                 "forward": None if x0 is None else float(data.qpos[0]) - x0,
                                 "expert_share_near": {str(s): v[0] for s, v in near.items()},
                                 "distance_kth": {str(s): v[1] for s, v in near.items()},
@@ -177,9 +182,9 @@ def main(argv=None):
                                                              if there else ""))
     q = [e["q1_first_action"] for e in res["episodes"] if e["q1_first_action"]]
     if q:
-        print(f"  the run's critic at each episode's first state: Q1 of the policy's action {np.mean([v['policy'] for v in q]):.1f}, "
-              f"of the expert's {np.mean([v['expert'] for v in q]):.1f} (means); the expert's action ranked higher in "
-              f"{sum(v['expert'] > v['policy'] for v in q)} of {len(q)}")
+        print(f"  the run's critic at each episode's first state: Q1 of the policy's action "
+              f"{np.mean([v['policy'] for v in q]):.1f}, of the expert's {np.mean([v['expert'] for v in q]):.1f} "
+              f"(means); the expert's action ranked higher in {sum(v['expert'] > v['policy'] for v in q)} of {len(q)}")
     if args.json:
         T.atomic_write(args.json, lambda tmp: T.write_text(tmp, json.dumps(res, indent=1) + "\n"))
     return 0
