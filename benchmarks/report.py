@@ -13,6 +13,7 @@ the expert policy file, else the dataset's expert episodes). Missing numbers sho
 import argparse
 import csv
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -380,10 +381,20 @@ def fmt_runs(cell):
 
 
 # ---------------------------------------------------------------- the expert score
-def _policy_file(spec):
+def _policy_file(spec, sha256=None):
+    """The expert policy file a dataset's source names: the bundled experts/<name> where it is that very file
+    (the sha256 the dataset recorded) or the named path is gone (another clone's), else the named path. So a
+    page reads the same from every clone of the repository."""
     path = R.abs_path(spec)
-    local = os.path.join(R.ROOT, "experts", os.path.basename(path))  # the bundled file, where the path was another clone's
-    return path if os.path.isfile(path) else local if os.path.isfile(local) else None
+    local = os.path.join(R.ROOT, "experts", os.path.basename(path))
+    if os.path.isfile(local) and (not os.path.isfile(path) or sha256 is not None and _sha256(local) == sha256):
+        return local
+    return path if os.path.isfile(path) else None
+
+
+def _sha256(path):
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 def _heldout(path):
@@ -440,7 +451,8 @@ def expert_reference(task, runs, overrides, read_datasets=True):
     for cfg in configs:
         for src in (cfg.get("dataset_metadata") or {}).get("sources") or []:
             spec = str(src.get("spec", ""))
-            path = _policy_file(spec[len("policy:"):]) if src.get("role") == "expert" and spec.startswith("policy:") else None
+            path = (_policy_file(spec[len("policy:"):], src.get("sha256"))
+                    if src.get("role") == "expert" and spec.startswith("policy:") else None)
             got = _heldout(path) if path else None
             if got:
                 ref.update(score=got[0], label=f"the expert's held-out evaluation, {got[1]} episodes, {R.cmd_path(path)}")

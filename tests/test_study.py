@@ -5,6 +5,7 @@ are computed by hand from the hand-written progress.csv values, not by calling t
 """
 import csv
 import glob
+import hashlib
 import json
 import os
 import re
@@ -338,6 +339,24 @@ def test_export_is_a_small_study_the_report_reads(tiny_study, tmp_path):
     again = run_cli("report.py", str(out), "--export", str(dest))
     assert again.returncode == 2 and "exists and is not empty" in again.stderr and len(again.stderr.splitlines()) == 1
     assert not list((tmp_path / "committed").glob("*.tmp"))
+
+
+def test_expert_policy_file_is_the_bundled_one_where_it_is_the_same_file(tmp_path):
+    """A dataset names its expert by the path of the clone that built it; the report reads the bundled
+    experts/<name> where that is the very file (the sha256 the dataset recorded) or the path is gone, so a
+    page reads the same from every clone; a different file at the named path is that file."""
+    bundled = os.path.join(ROOT, "experts", "walker2d_expert.pt")
+    with open(bundled, "rb") as f:
+        sha = hashlib.sha256(f.read()).hexdigest()
+    other = tmp_path / "clone" / "experts" / "walker2d_expert.pt"
+    other.parent.mkdir(parents=True)
+    shutil.copy(bundled, other)
+    assert RR._policy_file(str(other), sha) == bundled  # the same file elsewhere: the bundled copy
+    assert RR._policy_file(str(other), "0" * 64) == str(other)  # another file: the named one
+    assert RR._policy_file(str(other), None) == str(other)
+    other.unlink()
+    assert RR._policy_file(str(other), "0" * 64) == bundled  # the named path is gone
+    assert RR._policy_file(str(tmp_path / "none.pt"), None) is None
 
 
 @pytest.mark.parametrize("page", ["docs/results.md", "docs/results/long/report.md"])
