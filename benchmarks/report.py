@@ -382,14 +382,16 @@ def fmt_runs(cell):
 
 # ---------------------------------------------------------------- the expert score
 def _policy_file(spec, sha256=None):
-    """The expert policy file a dataset's source names: the bundled experts/<name> where it is that very file
-    (the sha256 the dataset recorded) or the named path is gone (another clone's), else the named path. So a
-    page reads the same from every clone of the repository."""
+    """The expert policy file a dataset's source names, by the path of the clone that built it: that path only
+    where it is the very file the dataset recorded (sha256) and the bundled experts/<name> is not, else the
+    bundled file (the same policy, maybe with held-out scores added later), else the path. So a page reads
+    the same from every clone of the repository."""
     path = R.abs_path(spec)
     local = os.path.join(R.ROOT, "experts", os.path.basename(path))
-    if os.path.isfile(local) and (not os.path.isfile(path) or sha256 is not None and _sha256(local) == sha256):
-        return local
-    return path if os.path.isfile(path) else None
+    recorded = lambda p: sha256 is not None and os.path.isfile(p) and _sha256(p) == sha256  # noqa: E731
+    if recorded(path) and not recorded(local) or not os.path.isfile(local):
+        return path if os.path.isfile(path) else None
+    return local
 
 
 def _sha256(path):

@@ -341,22 +341,28 @@ def test_export_is_a_small_study_the_report_reads(tiny_study, tmp_path):
     assert not list((tmp_path / "committed").glob("*.tmp"))
 
 
-def test_expert_policy_file_is_the_bundled_one_where_it_is_the_same_file(tmp_path):
-    """A dataset names its expert by the path of the clone that built it; the report reads the bundled
-    experts/<name> where that is the very file (the sha256 the dataset recorded) or the path is gone, so a
-    page reads the same from every clone; a different file at the named path is that file."""
+def test_expert_policy_file_is_the_bundled_one_unless_the_named_file_is_the_recorded_one(tmp_path):
+    """A dataset names its expert by the path of the clone that built it; the report reads that path only
+    where it is the very file the dataset recorded (sha256) and the bundled experts/<name> is not, so a
+    page reads the same from every clone; else the bundled file (held-out scores may have been added since)."""
     bundled = os.path.join(ROOT, "experts", "walker2d_expert.pt")
     with open(bundled, "rb") as f:
         sha = hashlib.sha256(f.read()).hexdigest()
     other = tmp_path / "clone" / "experts" / "walker2d_expert.pt"
     other.parent.mkdir(parents=True)
     shutil.copy(bundled, other)
-    assert RR._policy_file(str(other), sha) == bundled  # the same file elsewhere: the bundled copy
-    assert RR._policy_file(str(other), "0" * 64) == str(other)  # another file: the named one
-    assert RR._policy_file(str(other), None) == str(other)
+    assert RR._policy_file(str(other), sha) == bundled  # the same file in another clone: the bundled copy
+    other.write_bytes(b"their own expert")
+    mine = hashlib.sha256(b"their own expert").hexdigest()
+    assert RR._policy_file(str(other), mine) == str(other)  # another expert, the recorded one: that file
+    assert RR._policy_file(str(other), "0" * 64) == bundled  # neither is the recorded file (an older version)
+    assert RR._policy_file(str(other), None) == bundled
     other.unlink()
-    assert RR._policy_file(str(other), "0" * 64) == bundled  # the named path is gone
-    assert RR._policy_file(str(tmp_path / "none.pt"), None) is None
+    assert RR._policy_file(str(other), mine) == bundled  # the named path is gone
+    lone = tmp_path / "lone_expert.pt"  # no bundled file of that name
+    assert RR._policy_file(str(lone), None) is None
+    lone.write_bytes(b"x")
+    assert RR._policy_file(str(lone), None) == str(lone)
 
 
 @pytest.mark.parametrize("page", ["docs/results.md", "docs/results/long/report.md"])
