@@ -208,6 +208,8 @@ def plot_long(groups, experts, plot_dir, long_after, until, curve):
             ax.axhline(experts[row], color="k", linestyle=":", linewidth=1, label="expert score")
         last = max(r.series(SCORE)[0][-1] for r in groups[row])
         ax.set_xlim(0, max(until, last) * 1.03)
+        values = [v for r in groups[row] for v in r.series(SCORE)[1]]
+        ax.set_ylim(min(0.0, min(values)) - 3, max(100.0, max(values)) + 3)  # every panel from 0 (random) to 100 (expert)
         ax.set(ylabel="normalised score", title=f"{row[0]} {row[1]}: past {long_after // 1000}k updates")
         _updates_axis(ax, FuncFormatter)
         ax.legend(fontsize=7, loc="lower left")
