@@ -366,7 +366,7 @@ def test_expert_policy_file_is_the_bundled_one_unless_the_named_file_is_the_reco
 
 
 @pytest.mark.parametrize("page", ["docs/results.md", "docs/results/long/report.md"])
-def test_committed_pages_are_what_report_py_makes_of_the_committed_runs(page, tmp_path, monkeypatch, capsys):
+def test_committed_pages_are_what_report_py_makes_of_the_committed_runs(page, tmp_path, monkeypatch):
     """Every number on the results pages comes from the committed run files: the command on a page's
     "Written by" line, run again on them (into a scratch folder), writes the same page, line for line."""
     pytest.importorskip("matplotlib")
