@@ -13,7 +13,9 @@ distance to the k-th: whether the episode is where the expert's data is, or wher
 With --expert, also the mean ‖π(s) − expert(s)‖² along the episode, ‖π(s)‖² against ‖expert(s)‖² over its
 first 10 steps, and the run's critic Q1 of the policy's and of the expert's first action; with --expert-steps N,
 the expert acts for each episode's first N steps and the policy after them (does the policy walk once it is
-past the start?). --json writes all of it.
+past the start?). It also prints what the dataset holds at its episodes' first states: the expert's and the
+other transitions there, their mean ‖a‖², the run's critic's Q1 of them, and ‖mean action‖². --json writes
+all of it.
 """
 import argparse
 import dataclasses
@@ -37,19 +39,40 @@ def nearest_share(X, is_expert, z, k):
     return float(is_expert[idx].mean()), float(np.sqrt(d[idx].max()))
 
 
-def early_expert_share(data, steps):
-    """({T: share of expert transitions among the dataset's transitions at episode steps < T}, episode counts).
-    An episode starts where a transition's observation is not the previous transition's next observation."""
-    o, o2, e = data["observations"], data["next_observations"], data["is_expert"]
+def episode_steps(data):
+    """Each transition's step in its episode. An episode starts where a transition's observation is not the
+    previous transition's next observation."""
+    o, o2 = data["observations"], data["next_observations"]
     start = np.ones(len(o), bool)
     start[1:] = np.any(o[1:] != o2[:-1], axis=1)
-    pos = np.arange(len(o)) - np.flatnonzero(start)[np.cumsum(start) - 1]
+    return np.arange(len(o)) - np.flatnonzero(start)[np.cumsum(start) - 1]
+
+
+def early_expert_share(data, steps):
+    """({T: share of expert transitions among the dataset's transitions at episode steps < T}, episode counts)."""
+    e, pos = data["is_expert"], episode_steps(data)
     shares = {t: float(e[pos < t].mean()) for t in steps}
-    first = np.flatnonzero(start)
-    lengths = np.diff(np.append(first, len(o)))
+    first = np.flatnonzero(pos == 0)
+    lengths = np.diff(np.append(first, len(pos)))
     counts = {"expert_episodes": int(e[first].sum()), "other_episodes": int((~e[first]).sum()),
               "other_mean_length": float(lengths[~e[first]].mean()) if (~e[first]).any() else None}
     return shares, counts
+
+
+def start_actions(data, critic, mean, std):
+    """What the dataset teaches at its episodes' first states (step 0), for the expert's and the other
+    transitions: how many, the mean squared action ‖a‖², and the run's critic's mean Q1(s, a) of the dataset's
+    own actions there; and ‖ā‖² of the mean action over all of them, the action that behaviour cloning alone
+    pulls the start state toward (the start pose varies little)."""
+    first = episode_steps(data) == 0
+    s, a = data["observations"][first], data["actions"][first]
+    with torch.no_grad():
+        q1 = critic((torch.as_tensor(s) - mean) / std, torch.as_tensor(a))[0].numpy()
+    a, e, out = a.astype(np.float64), data["is_expert"][first], {}
+    for part, m in (("expert", e), ("other", ~e)):
+        out[part] = {"transitions": int(m.sum()), "action_sq": float((a[m] ** 2).sum(1).mean()) if m.any() else None,
+                     "q1": float(q1[m].mean()) if m.any() else None}
+    return {**out, "mean_action_sq": float((a.mean(0) ** 2).sum())}
 
 
 @dataclasses.dataclass
@@ -66,6 +89,7 @@ class Run:
     is_expert: np.ndarray
     step: int
     early: tuple  # early_expert_share's (shares, counts)
+    starts: dict  # start_actions'
 
 
 def load_run(run, checkpoint):
@@ -95,7 +119,7 @@ def load_run(run, checkpoint):
                            f"with a td3bc_pp.py checkpoint.pt of this run")
     X = ((obs - mean) / std).numpy()
     return Run(cfg, env, actor, critic, mean, std, X, train["is_expert"], int(ckpt["step"]),
-               early_expert_share(data, (10, 50)))
+               early_expert_share(data, (10, 50)), start_actions(data, critic, mean, std))
 
 
 def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None, expert_steps=0):
@@ -105,7 +129,7 @@ def episodes(run, checkpoint=None, n=10, at=(5, 50, 300, 900), k=20, expert=None
     act_expert = M.load_policy(expert)[1] if expert else None
     out = {"run": run, "update": r.step, "expert_steps": expert_steps, "train_transitions": len(r.X),
            "train_expert_share": float(r.is_expert.mean()), "expert_share_before_step": r.early[0],
-           "dataset_episodes": r.early[1], "episodes": []}
+           "dataset_episodes": r.early[1], "dataset_starts": r.starts, "episodes": []}
     env = r.env
     for i in range(n):
         o, _ = env.reset(seed=r.cfg["seed"] + 100 + i)
@@ -166,6 +190,11 @@ def main(argv=None):
     c = res["dataset_episodes"]
     print(f"  dataset episodes: {c['expert_episodes']:,} expert, {c['other_episodes']:,} others"
           + (f" of {c['other_mean_length']:.1f} steps on average" if c["other_mean_length"] else ""))
+    st = res["dataset_starts"]
+    print("  dataset at its episodes' first states: " + ", ".join(
+        f"{st[k]['transitions']:,} {k}" + (f" (mean ‖a‖² {st[k]['action_sq']:.2f}, critic's Q1 {st[k]['q1']:.1f})"
+                                          if st[k]["transitions"] else "") for k in ("expert", "other"))
+          + f"; ‖mean action‖² {st['mean_action_sq']:.3f}, the action behaviour cloning pulls the start toward")
     for i, e in enumerate(res["episodes"]):
         near = "; ".join(f"t={s}: {v:.2f} expert (k-th at {e['distance_kth'][s]:.2f})"
                          for s, v in e["expert_share_near"].items())

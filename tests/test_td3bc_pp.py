@@ -593,3 +593,11 @@ def test_episodes_py_nearest_data_and_early_share_by_hand():
             "is_expert": np.array([True, True, False, False, False])}
     assert E.early_expert_share(data, (1, 2, 3)) == ({1: 0.5, 2: 0.5, 3: 0.4},
                                                      {"expert_episodes": 1, "other_episodes": 1, "other_mean_length": 2.0})
+    # start_actions: step 0 is row 0 (expert) and row 3 (other); Q1 of a stand-in critic, Q1 = s + 10 a
+    # in normalised units (mean 1, std 2), so row 0 gives (0 - 1) / 2 + 10 * 0.5 and row 3 (10 - 1) / 2 - 10
+    data["actions"] = np.array([[0.5, 0.0], [9, 9], [9, 9], [-1.0, 0.5], [9, 9]], np.float32)
+    critic = lambda s, a: (s[:, 0] + 10 * a[:, 0], None)  # noqa: E731
+    got = E.start_actions(data, critic, torch.tensor([1.0]), torch.tensor([2.0]))
+    assert got == {"expert": {"transitions": 1, "action_sq": 0.25, "q1": 4.5},
+                   "other": {"transitions": 1, "action_sq": 1.25, "q1": -5.5},
+                   "mean_action_sq": pytest.approx(0.0625 + 0.0625)}  # mean action (-0.25, 0.25)
