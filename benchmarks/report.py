@@ -388,8 +388,10 @@ def _policy_file(spec, sha256=None):
     the same from every clone of the repository."""
     path = R.abs_path(spec)
     local = os.path.join(R.ROOT, "experts", os.path.basename(path))
-    recorded = lambda p: sha256 is not None and os.path.isfile(p) and _sha256(p) == sha256  # noqa: E731
-    if recorded(path) and not recorded(local) or not os.path.isfile(local):
+    def recorded(p):
+        return sha256 is not None and os.path.isfile(p) and _sha256(p) == sha256
+
+    if not os.path.isfile(local) or (recorded(path) and not recorded(local)):
         return path if os.path.isfile(path) else None
     return local
 
