@@ -884,6 +884,40 @@ def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
         RR.build_report(str(long), plots=False, long_folders=[str(long)])
 
 
+def test_fork_py_compare_by_hand(tmp_path, capsys):
+    """benchmarks/fork.py compare: over the evaluations after the fork's update up to the last one all of them
+    have, the mean score, evaluations below 60, episodes below 50 normalised with the dataset's reference scores
+    (400, 4400: return 400 + 40 x scores x) and the largest drop of the whole curve by FALL_RULE."""
+    import fork as FK
+
+    def rows(scores, episodes):
+        return [(10_000 * (i + 1), v, 0, 0, 0, 0, 0, 0, 0, [400 + 40 * x for x in e])
+                for i, (v, e) in enumerate(zip(scores, episodes))]
+    head, head_eps = [90, 91, 92, 93], [[90, 90]] * 4  # the run's own evaluations up to the fork at 40k
+    run = write_long_run(tmp_path, "run_s0", rows(head + [40, 45, 50, 55],
+                                                  head_eps + [[30, 50], [40, 60], [45, 90], [50, 50]]))
+    a = write_long_run(tmp_path, "fork_a_s0", rows(head + [88, 90, 89, 91],
+                                                   head_eps + [[85, 95], [20, 99], [88, 90], [90, 90]]))
+    b = write_long_run(tmp_path, "fork_b_s0", rows(head + [70, 20, 30], head_eps + [[70, 70], [10, 30], [20, 40]]))
+    for f, changed in ((a, {"gp_k": [1.0, 3.0]}), (b, {"alpha": [2.5, 0.5]})):
+        (f / "fork.json").write_text(json.dumps({"format": "fork-v1", "update": 40_000, "changed": changed}))
+    md = str(tmp_path / "forks.md")
+    assert FK.main(["compare", str(run), str(a), str(b), "--md", md]) == 0
+    table = open(md).read()
+    assert "Forked at update 40,000; evaluations after it up to 70,000" in table  # fork b ends at 70k
+    # the run at 50k-70k: 40, 45, 50; episodes 30 50 | 40 60 | 45 90 -> 3 below 50; the curve's windows of 3
+    # from 10k: the 20k plateau min(91, 92, 93) = 91 against the 50k stretch max(40, 45, 50) = 50: a drop of 41
+    assert f"| `{run}` | — | 3 | 45.0 | 3 | 3 of 6 | 41.0 (20k → 50k), **fall** |" in table
+    # fork a: 88, 90, 89; one episode (20) below 50; 91 - max(88, 90, 89) = 1
+    assert f"| `{a}` | gp_k 1.0 → 3.0 | 3 | 89.0 | 0 | 1 of 6 | 1.0 (20k → 50k) |" in table
+    # fork b: 70, 20, 30 (two below 60); episodes 70 70 | 10 30 | 20 40 -> 4 below 50; 91 - 70 = 21, no fall
+    assert f"| `{b}` | alpha 2.5 → 0.5 | 3 | 40.0 | 2 | 4 of 6 | 21.0 (20k → 50k) |" in table
+    assert table in capsys.readouterr().out
+    got = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "fork.py"), "compare", str(run), str(run)],
+                         capture_output=True, text=True)  # a folder that is no fork: one line, exit 2
+    assert got.returncode == 2 and got.stderr.strip().count("\n") == 0 and "no readable fork.json" in got.stderr
+
+
 def test_report_past_150k_figure(tmp_path, monkeypatch):
     """Issue 22's figure: per (task, setting) one panel with the seed mean over the seeds evaluated at each update
     (a seed that stopped earlier leaves the mean), the min–max band, each seed thin and labelled at its last

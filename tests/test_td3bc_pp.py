@@ -1,8 +1,10 @@
 """td3bc_pp.py checked against the paper (GP Eq. 10, CR Eq. 12/14) and an independent TD3+BC."""
 import copy
 import csv
+import glob
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -525,6 +527,38 @@ def test_other_env_needs_a_flag_and_scores_with_its_own_reference(tmp_path):
 
 
 # ---------------------------------------------------------------- benchmarks/episodes.py (issue 22)
+def test_fork_py_a_fork_that_changes_nothing_repeats_the_run_and_one_flag_changes_it(dataset, tmp_path):
+    """benchmarks/fork.py (issue 22's interventions): a fork continues from the run's own checkpoint (weights,
+    optimiser state, RNG), so with no flag changed it repeats the run's progress.csv exactly, and the flag it
+    changes is the only difference; a fork that cannot be honest (seed, unknown flag) is refused, nothing written."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import fork as FK
+    d = run(dataset, tmp_path, "r", "--total-updates", "20", "--eval-every", "10", "--save-every", "20", "--seed", "6")
+    at20 = str(tmp_path / "at20.pt")
+    shutil.copyfile(os.path.join(d, "checkpoint.pt"), at20)
+    assert T.main(["--resume", d, "--total-updates", "40"]) == 0  # the run itself, 20 -> 40
+    same = str(tmp_path / "same")
+    info = FK.new_fork(d, at20, ["gp_k=1.0"], same, total_updates=40)
+    assert info["update"] == 20 and info["changed"] == {"gp_k": [1.0, 1.0]}
+    alpha = str(tmp_path / "alpha")
+    FK.new_fork(d, at20, ["alpha=0.5"], alpha, total_updates=40)
+    cfg = json.load(open(os.path.join(alpha, "config.json")))
+    assert cfg["alpha"] == 0.5 and cfg["run_name"] == "alpha" and cfg["total_updates"] == 40 and cfg["seed"] == 6
+    for f in (same, alpha):
+        assert T.main(["--resume", f]) == 0
+    progress = {f: read_csv(os.path.join(f, "progress.csv")) for f in (d, same, alpha)}
+    assert progress[same] == progress[d] and [r["step"] for r in progress[d]] == ["10", "20", "30", "40"]
+    assert progress[alpha][:2] == progress[d][:2]  # the run's own evaluations up to the fork
+    assert progress[alpha][3]["losses/actor"] != progress[d][3]["losses/actor"]  # alpha weighs the actor's Q term
+    for bad, match in ((["seed=1"], "cannot change seed"), (["gp_kk=2"], "has no flag gp_kk"),
+                       (["gp_k=-1"], "finite number >= 0"), (["cr=yes"], "not a bool")):
+        with pytest.raises(T.UsageError, match=match):
+            FK.new_fork(d, at20, bad, str(tmp_path / "bad"), total_updates=40)
+        assert not os.path.exists(tmp_path / "bad") and not glob.glob(str(tmp_path / "bad.*"))
+    with pytest.raises(T.UsageError, match="not past the checkpoint's update 20"):
+        FK.new_fork(d, at20, [], str(tmp_path / "bad"), total_updates=20)
+
+
 def test_episodes_py_replays_the_runs_own_evaluation(dataset, tmp_path):
     """benchmarks/episodes.py looks at where a run's episodes go; it must play the very episodes the run's
     evaluation played (the same actor, state normalisation and env seeds), so its returns are progress.csv's."""
