@@ -39,7 +39,6 @@ import td3bc_pp as T  # noqa: E402
 # the length (--total-updates) and the device (--resume's own flag) are set otherwise.
 FIXED = {"seed", "dataset", "dataset_metadata", "normalize_states", "preset", "env_id", "algo", "run_name", "runs_dir",
          "resume", "overwrite", "total_updates", "device"}
-BEAR_ALGOS = {"BEAR++", "BEAR-QL+GP", "BEAR-QL+CR", "BEAR-QL"}
 LOW_SCORE = 60.0  # an evaluation "low" below this normalised score (the plateaus here are ~90)
 
 
@@ -89,7 +88,7 @@ def new_fork(run, checkpoint, sets, out, total_updates=None):
     total = cfg["total_updates"] if total_updates is None else total_updates
     if total <= step:
         raise T.UsageError(f"--total-updates {total} is not past the checkpoint's update {step}; pass a larger one")
-    trainer = B if cfg.get("algo") in BEAR_ALGOS else T
+    trainer = B if "mmd_sigma" in cfg else T  # a flag only bear_pp.py has
     cfg.update({k: v[1] for k, v in changed.items()}, total_updates=total, run_name=os.path.basename(os.path.normpath(out)),
                runs_dir=os.path.dirname(os.path.normpath(out)) or ".")
     args = argparse.Namespace(**{**vars(trainer.parse_args([])), **cfg, "device": "cpu"})
@@ -138,24 +137,25 @@ def compare(run, forks):
         raise T.UsageError(f"'{run}/config.json' has no reference scores (dataset_metadata ref_min_score, "
                            f"ref_max_score); compare needs them to normalise episodes")
     lo, hi = float(meta["ref_min_score"]), float(meta["ref_max_score"])
-    base, infos = progress(run), {}
+    infos = {}
     for f in forks:
         try:
             with open(os.path.join(f, "fork.json")) as fh:
                 infos[f] = json.load(fh)
         except (OSError, ValueError):
             raise T.UsageError(f"no readable fork.json in '{f}'; pass folders made by `fork.py new`")
+    rows = {f: progress(f) for f in [run, *forks]}
     out = []
     for at in sorted({i["update"] for i in infos.values()}):
         group = [f for f in forks if infos[f]["update"] == at]
-        until = int(min(max(r["step"] for r in progress(f)) for f in [run, *group]))
+        until = int(min(max(r["step"] for r in rows[f]) for f in [run, *group]))
         out += [f"Forked at update {at:,}; evaluations after it up to {until:,}; episodes below "
                 f"{RR.FAILED_BELOW:g} of their normalised score; the largest drop of the whole curve by report.py's "
                 f"rule ({RR.FALL_RULE}).", "",
                 "| run | changed | evaluations | mean score | below 60 | episodes below 50 | largest drop |",
                 "|---|---|---|---|---|---|---|"]
         for f in [run, *group]:
-            n = window_numbers(progress(f), lo, hi, at, until)
+            n = window_numbers(rows[f], lo, hi, at, until)
             what = "—" if f == run else ", ".join(f"{k} {a} → {b}" for k, (a, b) in infos[f]["changed"].items()) or "nothing"
             if n is None:
                 out.append(f"| `{f}` | {what} | 0 | — | — | — | — |")
