@@ -143,10 +143,11 @@ def mlp(inp, out, hidden=(256, 256)):
 
 
 def rlkit_init(net, last_bound):
-    """rlkit's initialisation (rlkit/torch/networks.py and policies.py; ../shared/REFERENCE.md):
-    hidden weights uniform in +-1/sqrt(fan), where rlkit's fanin_init takes fan = weight.size(0),
-    the layer's output width; hidden biases 0.1; the last layer's weight and bias uniform in
-    +-last_bound (3e-3 critics and VAE, 1e-3 the actor's mean and log-std head)."""
+    """rlkit's Mlp initialisation (rail-berkeley/d4rl_evaluations, bear/rlkit/torch/networks.py, Mlp;
+    fanin_init in bear/rlkit/torch/pytorch_util.py): hidden weights uniform in +-1/sqrt(fan), where
+    fanin_init takes fan = weight.size(0), the layer's output width; hidden biases 0.1; the last
+    layer's weight and bias uniform in +-last_bound (Mlp's init_w: 3e-3 for the critics, 1e-3 for
+    the actor's mean and log-std heads, TanhGaussianPolicy in bear/rlkit/torch/sac/policies.py)."""
     linears = [m for m in net if isinstance(m, nn.Linear)]
     with torch.no_grad():
         for layer in linears[:-1]:
@@ -197,7 +198,10 @@ class Critic(nn.Module):
 
 class VAE(nn.Module):
     """Behaviour model beta (rlkit, from BCQ): encoder (s, a) -> 750 -> 750 -> (mean, log_std clamped
-    to [-4, 15]) of a 2|A|-dim latent z; decoder (s, z) -> 750 -> 750 -> max_action * tanh."""
+    to [-4, 15]) of a 2|A|-dim latent z; decoder (s, z) -> 750 -> 750 -> max_action * tanh.
+    PyTorch's default nn.Linear init under either --init: rlkit's VAEPolicy (bear/rlkit/torch/sac/
+    policies.py) computes with plain torch.nn.Linear layers e1, e2, mean, log_std, d1, d2, d3 that
+    keep it (the Mlp layers it inherits, which rlkit's init touches, are never used)."""
 
     def __init__(self, obs_dim, act_dim, max_action):
         super().__init__()
@@ -225,9 +229,8 @@ def make_nets(obs_dim, act_dim, max_action, init, device):
     """The networks, the target critics (a copy) and log alpha = 0 (alpha = 1, rlkit)."""
     actor, critic = Actor(obs_dim, act_dim, max_action), Critic(obs_dim, act_dim)
     critic_t, vae = Critic(obs_dim, act_dim), VAE(obs_dim, act_dim, max_action)
-    if init == "rlkit":
-        for net, bound in ((actor.net, 1e-3), (critic.q1, 3e-3), (critic.q2, 3e-3), (vae.encoder, 3e-3),
-                           (vae.decoder, 3e-3)):
+    if init == "rlkit":  # the actor and critics as rlkit's Mlp; the VAE keeps PyTorch's default (VAE)
+        for net, bound in ((actor.net, 1e-3), (critic.q1, 3e-3), (critic.q2, 3e-3)):
             rlkit_init(net, bound)
     critic_t.load_state_dict(critic.state_dict())
     nets = {"actor": actor.to(device), "critic": critic.to(device), "critic_t": critic_t.to(device),

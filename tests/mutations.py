@@ -200,6 +200,13 @@ MUTATIONS = [
      "rlkit init: fan from the input width instead of rlkit's size(0)"),
     (BEAR, "for net, bound in ((actor.net, 1e-3),", "for net, bound in ((actor.net, 3e-3),",
      "rlkit init: actor's last layer +-3e-3 instead of 1e-3"),
+    # ---- bear_pp.py: the VAE keeps PyTorch's default init under --init rlkit, as rlkit's VAEPolicy (issue 33)
+    (BEAR, "for net, bound in ((actor.net, 1e-3), (critic.q1, 3e-3), (critic.q2, 3e-3)):",
+     "for net, bound in ((actor.net, 1e-3), (critic.q1, 3e-3), (critic.q2, 3e-3), (vae.encoder, 3e-3),\n"
+     "                           (vae.decoder, 3e-3)):",
+     "rlkit init: the VAE given rlkit's Mlp init (fanin_init, biases 0.1, +-3e-3) instead of PyTorch's default"),
+    (BEAR, "for net, bound in ((actor.net, 1e-3), (critic.q1, 3e-3), (critic.q2, 3e-3)):",
+     "for net, bound in ((actor.net, 1e-3),):", "rlkit init: the critics left at PyTorch's default init"),
 ]
 
 IGNORE = shutil.ignore_patterns(".git", "runs", "data", "docs", "experts", "benchmarks", "__pycache__",

@@ -449,25 +449,44 @@ def test_update_matches_the_reference_step(name):
         assert ref.log["alpha_clipped"] > 0, "the log-alpha clip must bind in this setting"
 
 
+def uniform_in(x, bound):
+    """Whether x looks drawn from U(-bound, bound): no entry outside, and (with enough entries to
+    tell: >= 500, the sample std then within ~2 % of its value) the std of a uniform, bound/sqrt(3)."""
+    x = x.detach().double().flatten()
+    if x.abs().max() > bound:
+        return False
+    return x.numel() < 500 or abs(x.std().item() / (bound / math.sqrt(3)) - 1) < 0.1
+
+
 def test_rlkit_initialisation_is_the_default():
-    """rlkit's init (networks.py, policies.py): hidden weights uniform in +-1/sqrt(weight.size(0)),
-    hidden biases 0.1, last layers uniform in +-3e-3 (critics, VAE) and +-1e-3 (actor); --init torch
-    keeps PyTorch's default (a last-layer bound of 1/sqrt(256))."""
+    """--init rlkit (the default) is rail-berkeley/d4rl_evaluations' BEAR: the actor and critics are
+    rlkit Mlps (bear/rlkit/torch/networks.py): hidden weights U(+-1/sqrt(weight.size(0))) (fanin_init,
+    bear/rlkit/torch/pytorch_util.py), hidden biases 0.1, last layers U(+-3e-3) (critics) and
+    U(+-1e-3) (actor's mean and log-std heads, TanhGaussianPolicy). rlkit's VAEPolicy computes only
+    with plain torch.nn.Linear layers, so every VAE layer keeps PyTorch's default init:
+    kaiming_uniform(a=sqrt(5)), i.e. weight and bias U(+-1/sqrt(fan_in)), fan_in = weight.size(1)."""
     torch.manual_seed(0)
     assert BP.parse_args([]).init == "rlkit"
     nets, log_alpha = BP.make_nets(17, 6, 1.0, "rlkit", torch.device("cpu"))
     assert log_alpha.item() == 0.0
-    for net, last in ((nets["actor"].net, 1e-3), (nets["critic"].q1, 3e-3), (nets["critic"].q2, 3e-3),
-                      (nets["vae"].encoder, 3e-3), (nets["vae"].decoder, 3e-3)):
+    for name, net, last in (("actor", nets["actor"].net, 1e-3), ("critic.q1", nets["critic"].q1, 3e-3),
+                            ("critic.q2", nets["critic"].q2, 3e-3)):
         linears = [m for m in net if isinstance(m, torch.nn.Linear)]
-        for layer in linears[:-1]:
-            bound = 1 / math.sqrt(layer.weight.shape[0])  # rlkit's fanin_init reads size[0]
-            assert layer.weight.abs().max() <= bound and layer.weight.abs().max() > 0.9 * bound
-            assert torch.equal(layer.bias, torch.full_like(layer.bias, 0.1))
-        assert linears[-1].weight.abs().max() <= last and linears[-1].weight.abs().max() > 0.5 * last
-        assert linears[-1].bias.abs().max() <= last
+        for i, layer in enumerate(linears[:-1]):
+            assert uniform_in(layer.weight, 1 / math.sqrt(layer.weight.shape[0])), f"{name} layer {i} weight"
+            assert torch.equal(layer.bias, torch.full_like(layer.bias, 0.1)), f"{name} layer {i} bias"
+        assert uniform_in(linears[-1].weight, last) and linears[-1].weight.abs().max() > 0.9 * last, name
+        assert uniform_in(linears[-1].bias, last), name
     for key in ("q1", "q2"):  # the target critics start equal to the online ones
         for p, q in zip(getattr(nets["critic"], key).parameters(), getattr(nets["critic_t"], key).parameters()):
             assert torch.equal(p, q)
     torch_nets, _ = BP.make_nets(17, 6, 1.0, "torch", torch.device("cpu"))
     assert torch_nets["critic"].q1[-1].weight.abs().max() > 0.01  # PyTorch's bound 1/16 for 256 inputs
+    for init, all_nets in (("rlkit", nets), ("torch", torch_nets)):
+        vae = all_nets["vae"]
+        for name, net in (("encoder", vae.encoder), ("decoder", vae.decoder)):
+            for i, layer in enumerate(m for m in net if isinstance(m, torch.nn.Linear)):
+                bound = 1 / math.sqrt(layer.weight.shape[1])
+                where = f"--init {init}: VAE {name} layer {i}"
+                assert uniform_in(layer.weight, bound) and layer.weight.abs().max() > 0.9 * bound, f"{where} weight"
+                assert uniform_in(layer.bias, bound) and layer.bias.std() > 0, f"{where} bias"
