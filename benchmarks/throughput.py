@@ -3,14 +3,18 @@
     python benchmarks/throughput.py                       # CPU, 1 thread (and CUDA when present)
     python benchmarks/throughput.py --modes td3bc td3bc_pp --repeats 3 --updates 50
 
-Each mode runs the scripts' own `update` function exactly as their main loops do: a synthetic
-dataset of walker2d dims (17 obs, 6 act) and size 1M lives on the device, indices are drawn there,
-and the update needs no host sync. Timing is after warm-up, the median of several repeats.
-Output: a table, then one JSON line per mode.
+Each mode builds the script's networks and optimisers as its main() does and calls its own
+`update` and `accumulate` exactly as its main loop does: a synthetic dataset of walker2d dims
+(17 obs, 6 act), 1M transitions by default, lives on the device, indices are drawn there, and the
+update needs no host sync. BEAR is timed after its warm-up (the actor loss with the Q term).
+Timing is after warm-up updates, the median of several repeats. Output: a table, then one JSON
+line per mode. tests/test_throughput.py runs it with a few updates, so it keeps working.
 """
 import argparse
 import json
+import math
 import os
+import platform
 import statistics
 import sys
 import time
@@ -18,17 +22,18 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import bear_pp  # noqa: E402
 import td3bc_pp  # noqa: E402
 
 OBS, ACT, B = 17, 6, 256
 # mode -> (script, extra flags)
 MODES = {
-    "td3bc": ("td3bc_pp", ["--gp-lambda", "0", "--no-cr"]),
-    "td3bc_pp": ("td3bc_pp", []),
-    "td3bc_pp_closed": ("td3bc_pp", ["--gp-closed-form"]),
-    "bear": ("bear_pp", ["--gp-lambda", "0", "--no-cr"]),
-    "bear_pp": ("bear_pp", []),
-    "bear_pp_closed": ("bear_pp", ["--gp-closed-form"]),
+    "td3bc": (td3bc_pp, ["--gp-lambda", "0", "--no-cr"]),
+    "td3bc_pp": (td3bc_pp, []),
+    "td3bc_pp_closed": (td3bc_pp, ["--gp-closed-form"]),
+    "bear": (bear_pp, ["--gp-lambda", "0", "--no-cr"]),
+    "bear_pp": (bear_pp, []),
+    "bear_pp_closed": (bear_pp, ["--gp-closed-form"]),
 }
 
 
@@ -60,7 +65,7 @@ def flops_per_update(mode, args):
         # Double backward: forward, input gradient (one forward's worth) and its backward (two),
         # 4 forwards per critic and pair. The closed form needs 3: the forward for the masks, the
         # mask-times-weights product and one weight-gradient product (see relu_mlp_input_grad).
-        f += pairs * 2 * critic * (3 if getattr(args, "gp_closed_form", False) else 4) / args.gp_every
+        f += pairs * 2 * critic * (3 if args.gp_closed_form else 4) / args.gp_every
     return 2 * f
 
 
@@ -81,63 +86,69 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def make_trainer(mode, device):
-    """The script's networks, optimisers and update step on a synthetic 1M dataset."""
-    name, flags = MODES[mode]
-    mod = __import__(name)
+def cpu_name():
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def make_trainer(mode, device, size):
+    """(flags, run): the script's networks and optimisers, built as its main() builds them, and
+    run(it0, k), which does updates it0 .. it0 + k - 1 on a synthetic dataset of `size` transitions
+    and returns the metrics accumulated over them."""
+    mod, flags = MODES[mode]
     args = mod.parse_args(["--dataset", "synthetic", *flags])
     mod.resolve_preset(args, "Walker2d-v5")
-    n = 1_000_000
     g = torch.Generator(device="cpu").manual_seed(0)
-    data = (torch.randn(n, OBS, generator=g), torch.rand(n, ACT, generator=g) * 2 - 1,
-            torch.randn(n, generator=g), torch.randn(n, OBS, generator=g), torch.ones(n))
+    data = (torch.randn(size, OBS, generator=g), torch.rand(size, ACT, generator=g) * 2 - 1,
+            torch.randn(size, generator=g), torch.randn(size, OBS, generator=g), torch.ones(size))
     data = tuple(x.to(device) for x in data)
-    # Build exactly what each script's main() builds.
-    actor, critic = mod.Actor(OBS, ACT, 1.0).to(device), mod.Critic(OBS, ACT).to(device)
-    critic_t = mod.Critic(OBS, ACT).to(device)
-    critic_t.load_state_dict(critic.state_dict())
-    if name == "td3bc_pp":
-        actor_t = mod.Actor(OBS, ACT, 1.0).to(device)
+    if mod is td3bc_pp:
+        actor, critic = mod.Actor(OBS, ACT, 1.0).to(device), mod.Critic(OBS, ACT).to(device)
+        actor_t, critic_t = mod.Actor(OBS, ACT, 1.0).to(device), mod.Critic(OBS, ACT).to(device)
         actor_t.load_state_dict(actor.state_dict())
-        nets = (actor, critic, actor_t, critic_t)
-        opts = (torch.optim.Adam(actor.parameters(), lr=args.lr_actor),
-                torch.optim.Adam(critic.parameters(), lr=args.lr_critic))
+        critic_t.load_state_dict(critic.state_dict())
+        nets = {"actor": actor, "critic": critic, "actor_t": actor_t, "critic_t": critic_t}
+        opts = {"actor": torch.optim.Adam(actor.parameters(), lr=args.lr_actor),
+                "critic": torch.optim.Adam(critic.parameters(), lr=args.lr_critic)}
 
-        def step(it, batch, stats):
-            mod.update(it, batch, nets, opts, args, 1.0, stats)
+        def update(it, batch):
+            return mod.update(it, batch, nets, opts, args, 1.0)
     else:
-        vae = mod.VAE(OBS, ACT, 1.0).to(device)
-        log_alpha = torch.nn.Parameter(torch.zeros((), device=device))
-        nets = (actor, critic, critic_t, vae)
-        opts = (torch.optim.Adam(actor.parameters(), lr=args.lr_actor),
-                torch.optim.Adam(critic.parameters(), lr=args.lr_critic),
-                torch.optim.Adam(vae.parameters(), lr=args.lr_vae), torch.optim.Adam([log_alpha], lr=args.lr_alpha))
-        # time BEAR after its 40k warm-up steps (the actor loss then includes the Q term)
-        offset = args.warmup_steps
+        nets, log_alpha = mod.make_nets(OBS, ACT, 1.0, args.init, device)
+        opts = {"actor": torch.optim.Adam(nets["actor"].parameters(), lr=args.lr_actor),
+                "critic": torch.optim.Adam(nets["critic"].parameters(), lr=args.lr_critic),
+                "vae": torch.optim.Adam(nets["vae"].parameters(), lr=args.lr_vae),
+                "alpha": torch.optim.Adam([log_alpha], lr=args.lr_alpha)}
 
-        def step(it, batch, stats):
-            mod.update(it + offset, batch, nets, log_alpha, opts, args, 1.0, stats)
+        def update(it, batch):  # numbered after the warm-up, so the actor loss includes the Q term
+            return mod.update(it + args.warmup_steps, batch, nets, opts, log_alpha, args, 1.0)
 
     def run(it0, k):
         stats = {}
         for it in range(it0, it0 + k):
-            idx = torch.randint(0, n, (B,), device=device)
-            step(it, tuple(x[idx] for x in data), stats)
+            idx = torch.randint(0, size, (B,), device=device)
+            mod.accumulate(stats, update(it, tuple(x[idx] for x in data)))
+        return stats
     return args, run
 
 
-def bench(mode, device, updates, repeats, warmup):
-    args, run = make_trainer(mode, device)
+def bench(mode, device, updates, repeats, warmup, size):
+    """(updates per second, FLOPs per update, the metric names the timed updates logged)."""
+    args, run = make_trainer(mode, device, size)
     run(1, warmup)
-    times, it = [], warmup + 1
+    times, it, logged = [], warmup + 1, set()
     for _ in range(repeats):
         sync(device)
         t = time.perf_counter()
-        run(it, updates)
+        stats = run(it, updates)
         sync(device)
         times.append(time.perf_counter() - t)
+        logged |= {k for k in stats if not k.startswith("n/")}
         it += updates
-    return updates / statistics.median(times), flops_per_update(mode, args)
+    return updates / statistics.median(times), flops_per_update(mode, args), sorted(logged)
 
 
 def main(argv=None):
@@ -149,6 +160,7 @@ def main(argv=None):
     p.add_argument("--updates", type=int, default=100, help="updates per timed repeat")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--warmup", type=int, default=20)
+    p.add_argument("--dataset-size", type=int, default=1_000_000, help="synthetic transitions on the device")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     devices = [torch.device("cpu")] if args.device in ("auto", "cpu") else []
@@ -157,28 +169,23 @@ def main(argv=None):
     results = []
     for device in devices:
         peak = matmul_peak(device)
-        hw = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu x{torch.get_num_threads()}"
+        hw = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
         for mode in args.modes:
-            try:
-                __import__(MODES[mode][0])
-            except ImportError:
-                print(f"skip {mode}: {MODES[mode][0]}.py not importable", file=sys.stderr)
-                continue
-            ups, flops = bench(mode, device, args.updates, args.repeats, args.warmup)
+            ups, flops, logged = bench(mode, device, args.updates, args.repeats, args.warmup, args.dataset_size)
             results.append({"mode": mode, "device": device.type, "hardware": hw, "updates_per_s": round(ups, 2),
                             "gflop_per_update": round(flops / 1e9, 3), "gflops": round(ups * flops / 1e9, 2),
                             "peak_gflops": round(peak, 2), "fraction_of_peak": round(ups * flops / 1e9 / peak, 3),
-                            "threads": torch.get_num_threads(), "torch": torch.__version__})
+                            "threads": torch.get_num_threads(), "torch": torch.__version__, "logged": logged})
     base = {r["device"]: r["updates_per_s"] for r in results if r["mode"] == "td3bc"}
     print(f"{'mode':<17}{'device':<8}{'upd/s':>9}{'GFLOP/upd':>11}{'GFLOP/s':>9}{'peak':>8}{'of peak':>9}"
           f"{'time vs td3bc':>15}")
     for r in results:
-        ratio = base[r["device"]] / r["updates_per_s"] if r["device"] in base else float("nan")
+        ratio = base[r["device"]] / r["updates_per_s"] if r["device"] in base else math.nan
         r["time_ratio_vs_td3bc"] = round(ratio, 3)
         print(f"{r['mode']:<17}{r['device']:<8}{r['updates_per_s']:>9.1f}{r['gflop_per_update']:>11.3f}"
               f"{r['gflops']:>9.1f}{r['peak_gflops']:>8.1f}{100 * r['fraction_of_peak']:>8.0f}%{ratio:>15.2f}")
     for r in results:
-        print(json.dumps(r))
+        print(json.dumps({k: v for k, v in r.items() if k != "logged"}))
     return results
 
 
