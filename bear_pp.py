@@ -93,8 +93,9 @@ def parse_args(argv=None):
     g.add_argument("--gp-repeats", type=int, default=16, help="batch states repeated N times for GP")
     g.add_argument("--gp-actions", type=str, default="random", choices=["random", "policy", "dataset"],
                    help="GP actions: uniform in the action box (paper), pi(s), or the dataset action")
-    g.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=False,
-                   help="faster closed-form grad_a Q of the ReLU critic instead of double backward")
+    g.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=True,
+                   help="grad_a Q of the ReLU critic in closed form; --no-gp-closed-form: by double backward "
+                        "(the same values up to float rounding, slower)")
     g.add_argument("--cr", action=argparse.BooleanOptionalAction, default=True,
                    help="critic-weighted constraint relaxation of the MMD term (Eq. 13)")
     g.add_argument("--cr-action", type=str, default="behaviour", choices=["behaviour", "dataset"],
@@ -267,9 +268,10 @@ def gp_pairs(kind, s, a, actor, repeats, max_action):
 
 
 def action_gradients(critic, s, a, closed_form=False):
-    """(grad_a Q1(s, a), grad_a Q2(s, a)), differentiable w.r.t. the critic's weights.
-    Default: double backward (create_graph=True), each critic on its own leaf copy of the actions.
-    closed_form=True (--gp-closed-form): relu_mlp_input_grad, equal up to float rounding, faster."""
+    """(grad_a Q1(s, a), grad_a Q2(s, a)), differentiable w.r.t. the critic's weights, by one of two paths:
+    closed_form=True (the trainer's default, --gp-closed-form): relu_mlp_input_grad, for ReLU MLP critics;
+    closed_form=False (--no-gp-closed-form; any critic): double backward (create_graph=True), each critic
+    on its own leaf copy of the actions. Both give the same values up to float rounding (tested)."""
     if closed_form:
         return tuple(relu_mlp_input_grad(q, torch.cat([s, a], -1))[:, s.shape[1]:] for q in (critic.q1, critic.q2))
     a1, a2 = a.detach().clone().requires_grad_(True), a.detach().clone().requires_grad_(True)
@@ -555,7 +557,10 @@ CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
 # policy.pt: the actor's last layer gives 2 * act_dim values, the first half the mean of u;
 # the deterministic action is max_action * tanh(mean)
 POLICY_OUTPUT, POLICY_HEADS = "tanh_gaussian", 2
-LEGACY_DEFAULTS = {"init": "torch"}  # runs made before --init existed used PyTorch's default init
+# Flags whose default differs from what runs made before the flag (or the default) existed did: those runs
+# resume with these values. Runs before --init used PyTorch's default init; runs before --gp-closed-form became
+# the default used double backward.
+LEGACY_DEFAULTS = {"init": "torch", "gp_closed_form": False}
 
 
 # ---- shared: errors and checks ----------------------------------------------------------------

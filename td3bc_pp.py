@@ -77,8 +77,9 @@ def parse_args(argv=None):
     g.add_argument("--gp-repeats", type=int, default=16, help="batch states repeated N times for GP")
     g.add_argument("--gp-actions", type=str, default="random", choices=["random", "policy", "dataset"],
                    help="GP actions: uniform in the action box (paper), pi(s), or the dataset action")
-    g.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=False,
-                   help="faster closed-form grad_a Q of the ReLU critic instead of double backward")
+    g.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=True,
+                   help="grad_a Q of the ReLU critic in closed form; --no-gp-closed-form: by double backward "
+                        "(the same values up to float rounding, slower)")
     g.add_argument("--cr", action=argparse.BooleanOptionalAction, default=True,
                    help="critic-weighted constraint relaxation of the BC term (Eq. 14)")
     g.add_argument("--preset", type=str, default="none", choices=["none", "paper"],
@@ -172,9 +173,10 @@ def gp_pairs(kind, s, a, actor, repeats, max_action):
 
 
 def action_gradients(critic, s, a, closed_form=False):
-    """(grad_a Q1(s, a), grad_a Q2(s, a)), differentiable w.r.t. the critic's weights.
-    Default: double backward (create_graph=True), each critic on its own leaf copy of the actions.
-    closed_form=True (--gp-closed-form): relu_mlp_input_grad, equal up to float rounding, faster."""
+    """(grad_a Q1(s, a), grad_a Q2(s, a)), differentiable w.r.t. the critic's weights, by one of two paths:
+    closed_form=True (the trainer's default, --gp-closed-form): relu_mlp_input_grad, for ReLU MLP critics;
+    closed_form=False (--no-gp-closed-form; any critic): double backward (create_graph=True), each critic
+    on its own leaf copy of the actions. Both give the same values up to float rounding (tested)."""
     if closed_form:
         return tuple(relu_mlp_input_grad(q, torch.cat([s, a], -1))[:, s.shape[1]:] for q in (critic.q1, critic.q2))
     a1, a2 = a.detach().clone().requires_grad_(True), a.detach().clone().requires_grad_(True)
@@ -409,7 +411,9 @@ CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
               "diag/q_expert_mean", "diag/q_nonexpert_mean",
               "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert", "eval/episode_returns"]
 POLICY_OUTPUT, POLICY_HEADS = "tanh", 1  # policy.pt: act_dim outputs; action = max_action * tanh(output)
-LEGACY_DEFAULTS = {}  # flags whose default differs from what runs made before the flag existed did
+# Flags whose default differs from what runs made before the flag (or the default) existed did: those runs
+# resume with these values. --gp-closed-form became the default later; runs before it used double backward.
+LEGACY_DEFAULTS = {"gp_closed_form": False}
 
 
 # ---- shared: errors and checks ----------------------------------------------------------------

@@ -8,7 +8,7 @@ runs, resumes checkpointed ones, restarts those without a checkpoint and extends
 A dataset is built by the first run that needs it, once per machine (a file lock), in --data-dir.
 
     python benchmarks/reproduce.py --variants TD3+BC TD3BC++ --datasets walker2d:ER5 --seeds 0 1 2 \
-        --updates 150000 --eval-every 10000 --gp-closed-form --jobs 2 --out runs/study   # --dry-run: plan, cost
+        --updates 150000 --eval-every 10000 --jobs 2 --out runs/study   # --dry-run: plan, cost
     python benchmarks/report.py runs/study
 
 --out holds study.json (commands, scale, hardware, statuses), runs/<variant>__<task>-<setting>__s<seed>/
@@ -53,7 +53,7 @@ VARIANTS = {v.slug: v for v in (  # the paper's variants in table order (README 
 )}
 _ALIASES = {"+gp": "td3bc_gp", "+cr": "td3bc_cr", "gp": "td3bc_gp", "cr": "td3bc_cr",
             "td3bc+gp": "td3bc_gp", "td3bc+cr": "td3bc_cr", "bear": "bear_ql", "bearql": "bear_ql"}
-# Updates per second of one run (one torch thread, evaluations included, --gp-closed-form), the median of
+# Updates per second of one run (one torch thread, evaluations included, the closed-form GP), the median of
 # the finished runs in docs/results/studies/ (150k updates, walker2d and halfcheetah): a 2-core Intel Xeon
 # (AVX-512) with two processes at a time, torch 2.13.0+cpu. BEAR from one run each.
 MEASURED_UPDATES_PER_S = {"bc": 127, "td3bc": 119, "td3bc_gp": 50, "td3bc_cr": 123, "td3bc_pp": 52,
@@ -197,7 +197,7 @@ def run_name(variant, dataset_key, seed):
 
 
 def build_commands(variants, datasets, seeds, scale, out, extra=(), extra_td3bc=(), extra_bear=(),
-                   gp_closed_form=False, preset=None, device=None):
+                   gp_closed_form=True, preset=None, device=None):
     """One Run per dataset x variant x seed with its fresh and resume argv (run in the repository root)."""
     runs_dir, logs_dir, runs = os.path.join(out, "runs"), os.path.join(out, "logs"), []
     for ds in datasets:
@@ -210,7 +210,8 @@ def build_commands(variants, datasets, seeds, scale, out, extra=(), extra_td3bc=
                        "--eval-episodes", str(scale.eval_episodes), "--save-every", str(scale.save_every),
                        "--threads", "1"]
                 cmd += ["--preset", preset] if preset else []
-                cmd += ["--gp-closed-form"] if gp_closed_form and script_supports(v.script, "--gp-closed-form") else []
+                # the closed-form GP is the trainers' default; double backward is asked for
+                cmd += ["--no-gp-closed-form"] if not gp_closed_form and script_supports(v.script, "--gp-closed-form") else []
                 cmd += ["--device", device] if device else []
                 cmd += [*extra, *(extra_td3bc if v.script == "td3bc_pp.py" else extra_bear)]
                 cmd += ["--runs-dir", cmd_path(runs_dir), "--run-name", name]
@@ -572,7 +573,9 @@ def parse_args(argv=None):
                    help="run on Ray: 'auto' = the running cluster, else a local Ray with --jobs CPUs; 'local' = "
                         "always a new local Ray with --jobs CPUs; or HOST:PORT")
     p.add_argument("--out", type=str, default=os.path.join(ROOT, "runs", "study"), help="study folder (default runs/study)")
-    p.add_argument("--gp-closed-form", action="store_true", help="pass --gp-closed-form (same GP, faster) where a trainer has it")
+    p.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=True,
+                   help="the trainers' closed-form GP (their default); --no-gp-closed-form passes --no-gp-closed-form "
+                        "(double backward: the same GP, slower)")
     p.add_argument("--preset", type=str, default=None, choices=["paper"], help="pass --preset paper (Table 6)")
     p.add_argument("--device", type=str, default=None, choices=["auto", "cpu", "cuda"], help="pass --device")
     p.add_argument("--extra", action="append", default=[], metavar="FLAGS",

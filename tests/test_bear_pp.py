@@ -511,7 +511,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
 
 
 def test_closed_form_gp_gives_same_losses_over_100_updates(float64):
-    """--gp-closed-form (the fast path) against the default double backward. In float64: in float32 the
+    """--gp-closed-form (the default) against --no-gp-closed-form (double backward). In float64: in float32 the
     two differ by matmul rounding (~1e-7), which BEAR's sampled MMD and alpha compound to ~1e-5 by
     update 100; the math is compared here, td3bc_pp's test shows float32 agreement for TD3BC++."""
     losses = []
@@ -519,7 +519,7 @@ def test_closed_form_gp_gives_same_losses_over_100_updates(float64):
         torch.manual_seed(5)
         args = bear_pp.parse_args(["--gp-every", "2", "--gp-repeats", "2", "--gp-k", "0.05", "--warmup-steps", "50",
                                    "--lr-actor", "1e-3", "--lr-critic", "1e-3", "--lr-vae", "1e-3",
-                                   *(["--gp-closed-form"] if closed else [])])
+                                   "--gp-closed-form" if closed else "--no-gp-closed-form"])
         bear_pp.resolve_preset(args, "Hopper-v5")
         nets, log_alpha = bear_pp.make_nets(3, 2, 1.0, "torch", torch.device("cpu"))
         opts = make_opts(nets, log_alpha, args)
@@ -535,3 +535,24 @@ def test_closed_form_gp_gives_same_losses_over_100_updates(float64):
     for row_a, row_b in zip(*losses):
         assert np.allclose(row_a, row_b, rtol=1e-5, atol=1e-5)
 
+
+
+def test_gp_closed_form_is_the_default_and_older_runs_resume_with_double_backward(tmp_path, monkeypatch):
+    """A new run uses the closed form (--gp-closed-form, still accepted; --no-gp-closed-form: double backward);
+    a run whose config.json predates that default (no gp_closed_form key) or says false resumes as it started."""
+    assert bear_pp.parse_args([]).gp_closed_form is True and bear_pp.parse_args(["--gp-closed-form"]).gp_closed_form
+    assert bear_pp.parse_args(["--no-gp-closed-form"]).gp_closed_form is False
+    write_dataset(str(tmp_path / "d.npz"), n=400)
+    i = RUN_FLAGS.index("--total-updates")
+    short = RUN_FLAGS[:i] + ["--total-updates", "2"] + RUN_FLAGS[i + 2:]
+    rc, out, err = finish(start(["--dataset", "d.npz", "--run-name", "new", *short], tmp_path))
+    assert rc == 0, err
+    path = tmp_path / "runs" / "new" / "config.json"
+    config = json.loads(path.read_text())
+    assert config["gp_closed_form"] is True
+    monkeypatch.chdir(tmp_path)  # the run's config.json names its dataset relative to where it started
+    for saved in ("absent", False, True):
+        old = {k: v for k, v in config.items() if k != "gp_closed_form"}
+        path.write_text(json.dumps(old if saved == "absent" else dict(old, gp_closed_form=saved)))
+        run = bear_pp.open_run(bear_pp.parse_args(["--resume", str(path.parent)]), "bear_pp")
+        assert run.args.gp_closed_form is (saved is True), saved

@@ -136,15 +136,19 @@ def test_passthrough_flags(tmp_path):
     ds = RP.plan_datasets(["walker2d:ER5"], [], 1000)
     runs = RP.build_commands(["td3bc_pp", "bear_pp"], ds, [0], RP.Scale(), str(tmp_path), extra=["--batch-size", "64"],
                              extra_td3bc=["--gp-every", "3"], extra_bear=["--warmup-steps", "10"],
-                             gp_closed_form=True, preset="paper")
+                             preset="paper")
     td3, bear = runs[0].command, runs[1].command
     assert flag(td3, "--preset") == "paper" and flag(bear, "--preset") == "paper"
     assert flag(td3, "--batch-size") == "64" and flag(bear, "--batch-size") == "64"
     assert flag(td3, "--gp-every") == "3" and "--gp-every" not in bear
     assert flag(bear, "--warmup-steps") == "10" and "--warmup-steps" not in td3
-    assert "--gp-closed-form" in td3
+    assert not any("closed-form" in a for a in td3 + bear)  # the closed form is the trainers' default
+    double = RP.build_commands(["td3bc_pp", "bear_pp"], ds, [0], RP.Scale(), str(tmp_path), gp_closed_form=False)
+    assert "--no-gp-closed-form" in double[0].command
     with open(os.path.join(ROOT, "bear_pp.py")) as f:  # passed to bear_pp.py only if it defines the flag
-        assert ("--gp-closed-form" in bear) == ('"--gp-closed-form"' in f.read())
+        assert ("--no-gp-closed-form" in double[1].command) == ('"--gp-closed-form"' in f.read())
+    assert RP.parse_args([]).gp_closed_form and RP.parse_args(["--gp-closed-form"]).gp_closed_form
+    assert not RP.parse_args(["--no-gp-closed-form"]).gp_closed_form
 
 
 def test_skip_resume_restart(tmp_path):

@@ -418,6 +418,31 @@ def test_closed_form_gp_gives_same_losses_over_100_updates():
         assert np.allclose(row_a, row_b, rtol=1e-5, atol=1e-5)
 
 
+def test_gp_closed_form_is_the_default_and_older_runs_resume_with_double_backward(dataset, tmp_path, monkeypatch):
+    """update() takes the closed form in a new run (--gp-closed-form, still accepted) and double backward with
+    --no-gp-closed-form; a run whose config.json predates that default (no gp_closed_form key) or says false
+    resumes with double backward, one that says true with the closed form."""
+    assert T.parse_args(["--gp-closed-form"]).gp_closed_form and not T.parse_args(["--no-gp-closed-form"]).gp_closed_form
+    used, real = [], T.gradient_penalty
+    monkeypatch.setattr(T, "gradient_penalty", lambda *a: used.append(a[4]) or real(*a))
+    flags = ["--eval-every", "10", "--save-every", "10", "--gp-every", "5"]
+    new = run(dataset, tmp_path, "new", "--total-updates", "10", *flags)
+    assert used == [True, True] and json.load(open(os.path.join(new, "config.json")))["gp_closed_form"] is True
+    used.clear()
+    run(dataset, tmp_path, "double", "--total-updates", "5", "--no-gp-closed-form", *flags)
+    assert used == [False]
+    path = os.path.join(new, "config.json")
+    config = json.load(open(path))
+    for saved in ("absent", False, True):
+        old = {k: v for k, v in config.items() if k != "gp_closed_form"}
+        with open(path, "w") as f:
+            json.dump(old if saved == "absent" else dict(old, gp_closed_form=saved), f)
+        used.clear()
+        assert T.main(["--resume", new, "--total-updates", str(config["total_updates"] + 5)]) == 0
+        config["total_updates"] += 5
+        assert used == [saved is True], saved
+
+
 def test_state_normalisation_is_td3bc_s(dataset, tmp_path):
     d = run(dataset, tmp_path, "norm", "--total-updates", "10", "--eval-every", "10", "--diag-size", "0")
     pol = torch.load(os.path.join(d, "policy.pt"), weights_only=True)
