@@ -1,4 +1,4 @@
-"""Evaluate a policy.pt (README, "The policy.pt format") with and without rollout noise.
+"""Evaluate a policy.pt (docs/formats.md, "The policy.pt format") with and without rollout noise.
 
     python experts/evaluate_policy.py experts/walker2d_expert.pt --episodes 50 --noise 0 0.1
 
@@ -8,6 +8,9 @@ the D4RL-normalised score, so one can check that a rolled-out dataset's returns 
 deterministic policy's. Episode i starts from env seed `--seed + i`; the default seeds
 (20,000 + i) are train_expert.py's held-out ones, disjoint from the seeds its picks were chosen on
 (10,000 + the run's seed + i).
+
+This module owns what both scripts in experts/ use to read and roll out a policy file (the actor MLP,
+the reference scores, the held-out seeds); train_expert.py imports them from here.
 """
 import argparse
 import json
@@ -16,9 +19,22 @@ import sys
 
 import numpy as np
 import torch
+import torch.nn as nn
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from train_expert import HELDOUT_SEED, REF_SCORES, mlp  # noqa: E402
+# D4RL reference returns (random, expert) used for the normalised score of the MuJoCo tasks.
+REF_SCORES = {"hopper": (-20.272305, 3234.3), "walker2d": (1.629008, 4592.3),
+              "halfcheetah": (-280.178953, 12135.0)}
+HELDOUT_SEED = 20_000  # train_expert.py's held-out measurement of a pick: env seeds 20,000 + i
+
+
+def mlp(inp, out, hidden=(256, 256)):
+    """The actor (and critic) network of experts/: Linear-ReLU layers of `hidden` widths, then Linear."""
+    layers, d = [], inp
+    for h in hidden:
+        layers += [nn.Linear(d, h), nn.ReLU()]
+        d = h
+    layers.append(nn.Linear(d, out))
+    return nn.Sequential(*layers)
 
 
 def net_of(pol):

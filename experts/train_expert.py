@@ -1,7 +1,7 @@
 """Online TD3 (Fujimoto et al. 2018) for the project's bundled behaviour policies.
 
 A CleanRL-style single file. It trains a deterministic actor on a gymnasium MuJoCo v5 env and writes
-snapshots in the project's documented `policy.pt` format (see README, "The policy.pt format"), so that
+snapshots in the project's documented `policy.pt` format (docs/formats.md, "The policy.pt format"), so that
 `make_contaminated.py --expert policy:PATH` can roll them out. The "expert" policy is the best
 evaluated snapshot; a "medium" policy (D4RL: about one third of the expert's return) is an earlier
 snapshot of the same run, picked with `--pick-medium` once training is done.
@@ -38,12 +38,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+# The policy file's network, rollout and reference scores: evaluate_policy.py (this folder) owns them.
+from evaluate_policy import HELDOUT_SEED, REF_SCORES, episode_returns, mlp, net_of
 
-# D4RL reference returns (random, expert) used for the normalised score of the MuJoCo tasks.
-REF_SCORES = {"hopper": (-20.272305, 3234.3), "walker2d": (1.629008, 4592.3),
-              "halfcheetah": (-280.178953, 12135.0)}
 PICK_SEED_BASE = 10_000  # evaluations during training (the picks choose from them): seeds 10,000 + seed + i
-HELDOUT_SEED = 20_000  # the held-out measurement of a pick: seeds 20,000 + i
 HELDOUT_EPISODES = 50
 
 
@@ -101,15 +99,6 @@ def die(msg):
     """A user error: one line on stderr, exit 2."""
     print(f"error: {msg}", file=sys.stderr)
     sys.exit(2)
-
-
-def mlp(inp, out, hidden=(256, 256)):
-    layers, d = [], inp
-    for h in hidden:
-        layers += [nn.Linear(d, h), nn.ReLU()]
-        d = h
-    layers.append(nn.Linear(d, out))
-    return nn.Sequential(*layers)
 
 
 class Critic(nn.Module):
@@ -185,10 +174,6 @@ def eval_record(env_id, mean, std, episodes, seeds):
 def heldout(pol, seeds):
     """The deterministic policy of a policy-v1 dict over the held-out episodes (evaluate_policy.py's
     rollout: obs normalisation, then max_action * tanh)."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    if here not in sys.path:
-        sys.path.insert(0, here)
-    from evaluate_policy import episode_returns, net_of
     r = episode_returns(pol, net_of(pol), seeds[1] - seeds[0] + 1, 0.0, seeds[0])
     return eval_record(pol["env_id"], r.mean(), r.std(), len(r), seeds)
 
@@ -259,10 +244,6 @@ def add_heldout(path, pick_episodes, heldout_episodes):
                      "experts/evaluate_policy.py")
     pick_seeds, heldout_seeds = eval_seeds(int(obj["seed"]), pick_episodes, heldout_episodes)
     # The recorded picking evaluation, measured again here: the rollout is the same, so it should agree.
-    here = os.path.dirname(os.path.abspath(__file__))
-    if here not in sys.path:
-        sys.path.insert(0, here)
-    from evaluate_policy import episode_returns, net_of
     again = episode_returns(obj, net_of(obj), pick_episodes, 0.0, pick_seeds[0])
     agrees = abs(float(again.mean()) - obj["eval_return_mean"]) < 1e-6 * max(1.0, abs(obj["eval_return_mean"]))
     new = dict(obj)

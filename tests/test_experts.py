@@ -44,6 +44,26 @@ def test_policy_loads_weights_only_and_runs_an_episode(path):
     assert abs(np.mean(ret) - h["return_mean"]) < 4 * h["return_std"] / np.sqrt(5) + 0.1 * abs(h["return_mean"]), ret
 
 
+def test_experts_scripts_import_one_way_without_path_edits():
+    """evaluate_policy.py owns the policy file's network and rollout; train_expert.py imports them from it, never
+    the other way round, and neither edits sys.path (each runs as `python experts/<script>.py`, whose folder
+    Python puts first on the path)."""
+    import ast
+
+    def imported(name):
+        with open(os.path.join(ROOT, "experts", name)) as f:
+            src = f.read()
+        tree = ast.parse(src)
+        mods = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        return mods, src
+
+    ev, ev_src = imported("evaluate_policy.py")
+    tr, tr_src = imported("train_expert.py")
+    assert "train_expert" not in ev and "evaluate_policy" in tr
+    assert "sys.path" not in ev_src and "sys.path" not in tr_src
+
+
 def test_local_dataset_from_bundled_expert(tmp_path):
     experts = [p for p in POLICIES if p.endswith("_expert.pt")]
     task = os.path.basename(experts[0]).split("_")[0]
