@@ -737,11 +737,15 @@ def write_dataset(path, data, meta):
 @contextlib.contextmanager
 def atomic_write(path):
     """A temp file in path's folder, renamed to `path` only when the block ends without an error: no
-    half-written file remains, also on KeyboardInterrupt."""
+    half-written file remains, also on KeyboardInterrupt. The file gets the mode of any new file (0666
+    less the umask), not mkstemp's private 0600, so a class can share one dataset."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
         with os.fdopen(fd, "w+b") as f:
             yield f
         os.replace(tmp, path)

@@ -744,3 +744,17 @@ def test_policy_rollout_is_the_same_whatever_kernels_the_cpu_picks(tmp_path):
         assert p.returncode == 0, p.stderr
         outs.append(mc_load(out)[0])
     assert all(np.array_equal(outs[0][k], outs[1][k]) for k in outs[0])
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002, 0o077])
+def test_written_files_take_the_users_umask(tmp_path, umask):
+    """A dataset is written through a private temp file, but ends with the mode of any new file of the user
+    (0666 less the umask), so a class can read one shared file: not mkstemp's 0600."""
+    old = os.umask(umask)
+    try:
+        with mc.atomic_write(str(tmp_path / "d.npz")) as f:
+            f.write(b"x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "d.npz").stat().st_mode & 0o777 == 0o666 & ~umask
+    assert os.listdir(tmp_path) == ["d.npz"]
