@@ -4,7 +4,8 @@ Gao et al., "Robust Offline Reinforcement Learning with Gradient Penalty and Con
 (arXiv 2210.10469), on top of BEAR-QL (Kumar et al. 2019) as the paper ran it: rlkit's BEARTrainer
 in rail-berkeley/d4rl_evaluations (comments marked "rlkit" say where; docs/bear.md lists every
 difference). The file reads like the paper: flags, networks, the update (equations in order),
-evaluation, main loop; the infrastructure a reader can skip is below main(), behind a banner.
+evaluation, main loop; the infrastructure a reader can skip is below main(), behind a banner that
+says which of its names the method calls (copy the whole file to run it).
 
     BEAR++    python bear_pp.py --dataset runs/data/walker2d-ER7.npz --preset paper
     BEAR-QL   ... --gp-lambda 0 --no-cr        +GP only  ... --no-cr     +CR only  ... --gp-lambda 0
@@ -39,7 +40,7 @@ PAPER_PRESETS = {"walker2d": ("laplacian", 20.0, 1.0), "hopper": ("laplacian", 2
 
 
 # ----------------------------------------------------------------------------------------------
-# 1. Flags (the paper's and rlkit's defaults; docs/flags.md lists them all)
+# 1. Flags (the paper's and rlkit's defaults; docs/bear.md lists them all with their sources)
 # ----------------------------------------------------------------------------------------------
 def parse_args(argv=None):
     p = ArgumentParser(description="BEAR++ (BEAR-QL + gradient penalty + constraint relaxation)",
@@ -144,7 +145,8 @@ def mlp(inp, out, hidden=(256, 256)):
 
 
 def rlkit_init(net, last_bound):
-    """rlkit's initialisation (rlkit/torch/networks.py and policies.py; ../shared/REFERENCE.md):
+    """rlkit's initialisation (rail-berkeley/d4rl_evaluations: bear/rlkit/torch/networks.py, Mlp, and
+    bear/rlkit/torch/sac/policies.py, TanhGaussianPolicy):
     hidden weights uniform in +-1/sqrt(fan), where rlkit's fanin_init takes fan = weight.size(0),
     the layer's output width; hidden biases 0.1; the last layer's weight and bias uniform in
     +-last_bound (3e-3 critics and VAE, 1e-3 the actor's mean and log-std head)."""
@@ -515,7 +517,7 @@ def main(argv=None):
                 returns = evaluate(actor, critic, run.env, args.eval_episodes, args.seed + 100, obs_mean, obs_std,
                                    device, args.eval_samples)
                 diag, qs = diagnostics(actor, critic, held)
-                row = log.evaluation(state, it, returns, diag, qs)  # progress.csv; columns: docs/outputs.md
+                row = log.evaluation(state, it, returns, diag, qs)  # progress.csv; columns: docs/formats.md
                 phase = f"warm-up {it}/{args.warmup_steps}" if it <= args.warmup_steps else "RL"
                 print(f"update {it:>8}  {phase}  return {row['eval/return']:9.1f}  normalized "
                       f"{row['eval/normalized_score']:6.1f}  critic {row['losses/critic']:8.3f}  mmd {row['bear/mmd']:.4f}"
@@ -532,8 +534,12 @@ def main(argv=None):
 
 # ==============================================================================================
 # Infrastructure a reader can skip: errors, flag checks, the dataset, the run folder, checkpoints,
-# logging and signals. The blocks between "shared:" markers are identical in td3bc_pp.py and
-# bear_pp.py (tests/test_shared_blocks.py checks it); the rest is this script's own.
+# logging and signals. Skip it to read the method, but keep it in a copy that is to run: the parts
+# above call ten names defined below (ArgumentParser, UsageError, task_of, open_run, load_checkpoint,
+# save_checkpoint, save_policy, Logger, accumulate, StopOnSignal), and `python bear_pp.py` starts at
+# cli(), the last function. Sections 2-4 alone (networks, the update, evaluation) need only torch and
+# numpy. The blocks between "shared:" markers are identical in td3bc_pp.py and bear_pp.py
+# (tests/test_shared_blocks.py checks it); the rest is this script's own.
 # ==============================================================================================
 def check_flags(args):
     positive = ["total_updates", "batch_size", "target_samples", "mmd_samples", "gp_every", "gp_repeats",
@@ -828,7 +834,7 @@ def accumulate(stats, metrics):
 
 
 class Logger:
-    """progress.csv (CSV_FIELDS), optional TensorBoard and wandb, and the stdout line (docs/outputs.md)."""
+    """progress.csv (CSV_FIELDS), optional TensorBoard and wandb, and the stdout line (docs/formats.md)."""
 
     def __init__(self, run, start):
         self.run, self.writer, self.t_last, self.it_last = run, None, time.time(), start

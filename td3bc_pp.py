@@ -3,7 +3,8 @@
 Gao et al., "Robust Offline Reinforcement Learning with Gradient Penalty and Constraint Relaxation"
 (arXiv 2210.10469), on top of TD3+BC (Fujimoto & Gu 2021). The file reads like the paper:
 flags, networks, the update (equations in order), evaluation, main loop; the infrastructure a
-reader can skip (checks, files, checkpoints, logging) is below main(), behind a banner.
+reader can skip (checks, files, checkpoints, logging) is below main(), behind a banner that says
+which of its names the method calls (copy the whole file to run it).
 
     TD3BC++   python td3bc_pp.py --dataset runs/data/walker2d-ER7.npz
     TD3+BC    ... --gp-lambda 0 --no-cr        +GP only  ... --no-cr     +CR only  ... --gp-lambda 0
@@ -34,7 +35,7 @@ PAPER_PRESETS = {"walker2d": (2.5, 1.0), "hopper": (2.5, 1.0), "halfcheetah": (2
 
 
 # ----------------------------------------------------------------------------------------------
-# 1. Flags (the paper's defaults; docs/flags.md lists them all)
+# 1. Flags (the paper's defaults; docs/td3bc_pp.md lists them all with their sources)
 # ----------------------------------------------------------------------------------------------
 def parse_args(argv=None):
     p = ArgumentParser(description="TD3BC++ (TD3+BC + gradient penalty + constraint relaxation)",
@@ -228,7 +229,8 @@ def soft_update(target, net, tau):
 
 def actor_loss_fn(actor, critic, s, a, alpha, w):
     """Eq. 4 / Eq. 14: -lambda mean Q1(s, pi(s)) + mean(W * per-sample MSE(pi(s), a)),
-    lambda = alpha / mean|Q1(s, pi(s))| (detached). W = 1 gives TD3+BC; alpha = 0 gives BC."""
+    lambda = alpha / mean|Q1(s, pi(s))| (detached), as the TD3+BC code computes it; the paper writes
+    the mean |Q(s, a)| (docs/td3bc_pp.md, deviations). W = 1 gives TD3+BC; alpha = 0 gives BC."""
     pi = actor(s)
     q = critic.q1(torch.cat([s, pi], -1)).squeeze(-1)
     lmbda = alpha / q.abs().mean().detach().clamp_min(1e-8)  # guard only for Q == 0 exactly
@@ -376,7 +378,7 @@ def main(argv=None):
             if it % args.eval_every == 0 or it == args.total_updates:
                 returns = evaluate(actor, run.env, args.eval_episodes, args.seed + 100, obs_mean, obs_std, device)
                 diag, qs = diagnostics(actor, critic, held)
-                row = log.evaluation(state, it, returns, diag, qs)  # progress.csv; columns: docs/outputs.md
+                row = log.evaluation(state, it, returns, diag, qs)  # progress.csv; columns: docs/formats.md
                 print(f"update {it:>8}  return {row['eval/return']:9.1f}  normalized {row['eval/normalized_score']:6.1f}"
                       f"  critic {row['losses/critic']:8.3f}  |grad_a Q1(pi)| {diag['diag/grad_norm_policy_nonexpert']:7.3f}"
                       f"  gp {row.get('losses/gp', 0.0):.4f}  SPS {log.sps:.0f}", flush=True)
@@ -391,8 +393,12 @@ def main(argv=None):
 
 # ==============================================================================================
 # Infrastructure a reader can skip: errors, flag checks, the dataset, the run folder, checkpoints,
-# logging and signals. The blocks between "shared:" markers are identical in td3bc_pp.py and
-# bear_pp.py (tests/test_shared_blocks.py checks it); the rest is this script's own.
+# logging and signals. Skip it to read the method, but keep it in a copy that is to run: the parts
+# above call ten names defined below (ArgumentParser, UsageError, task_of, open_run, load_checkpoint,
+# save_checkpoint, save_policy, Logger, accumulate, StopOnSignal), and `python td3bc_pp.py` starts at
+# cli(), the last function. Sections 2-4 alone (networks, the update, evaluation) need only torch and
+# numpy. The blocks between "shared:" markers are identical in td3bc_pp.py and bear_pp.py
+# (tests/test_shared_blocks.py checks it); the rest is this script's own.
 # ==============================================================================================
 def check_flags(args):
     positive = ["total_updates", "batch_size", "policy_freq", "gp_every", "gp_repeats", "eval_every", "threads",
@@ -681,7 +687,7 @@ def accumulate(stats, metrics):
 
 
 class Logger:
-    """progress.csv (CSV_FIELDS), optional TensorBoard and wandb, and the stdout line (docs/outputs.md)."""
+    """progress.csv (CSV_FIELDS), optional TensorBoard and wandb, and the stdout line (docs/formats.md)."""
 
     def __init__(self, run, start):
         self.run, self.writer, self.t_last, self.it_last = run, None, time.time(), start
