@@ -369,7 +369,7 @@ def test_expert_policy_file_is_the_bundled_one_unless_the_named_file_is_the_reco
     assert RR._policy_file(str(lone), None) == str(lone)
 
 
-@pytest.mark.parametrize("page", ["docs/results.md", "docs/results/long/report.md"])
+@pytest.mark.parametrize("page", ["docs/results.md", "investigations/long/report.md"])
 def test_committed_pages_are_what_report_py_makes_of_the_committed_runs(page, tmp_path, monkeypatch):
     """Every number on the results pages comes from the committed run files: the command on a page's
     "Written by" line, run again on them (into a scratch folder), writes the same page, line for line."""
@@ -394,7 +394,7 @@ def test_exported_studies_in_docs_are_not_git_ignored():
     # An export under docs/results/studies/ holds a runs/ folder; an ignore rule for runs/ anywhere
     # (instead of the top-level /runs/) once kept a whole exported study out of the repository.
     for name in RR.EXPORT_FILES:
-        path = f"docs/results/studies/any-study/runs/td3bc__walker2d-ER5__s0/{name}"
+        path = os.path.join("docs", "results", "studies", "a-study-not-made", "runs", "td3bc__walker2d-ER5__s0", name)
         res = subprocess.run(["git", "check-ignore", "-q", path], cwd=ROOT)
         assert res.returncode == 1, f"{path} is git-ignored: an exported study would not be committed"
     assert subprocess.run(["git", "check-ignore", "-q", "runs/study/study.json"], cwd=ROOT).returncode == 0
@@ -889,9 +889,10 @@ def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
 
 
 def test_fork_py_compare_by_hand(tmp_path, capsys):
-    """benchmarks/fork.py compare: over the evaluations after the fork's update up to the last one all of them
+    """investigations/fork.py compare: over the evaluations after the fork's update up to the last one all of them
     have, the mean score, evaluations below 60, episodes below 50 normalised with the dataset's reference scores
     (400, 4400: return 400 + 40 x scores x) and the largest drop of the whole curve by FALL_RULE."""
+    sys.path.insert(0, os.path.join(ROOT, "investigations"))
     import fork as FK
 
     def rows(scores, episodes):
@@ -917,7 +918,7 @@ def test_fork_py_compare_by_hand(tmp_path, capsys):
     # fork b: 70, 20, 30 (two below 60); episodes 70 70 | 10 30 | 20 40 -> 4 below 50; 91 - 70 = 21, no fall
     assert f"| `{b}` | alpha 2.5 → 0.5 | 3 | 40.0 | 2 | 4 of 6 | 21.0 (20k → 50k) |" in table
     assert table in capsys.readouterr().out
-    got = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "fork.py"), "compare", str(run), str(run)],
+    got = subprocess.run([sys.executable, os.path.join(ROOT, "investigations", "fork.py"), "compare", str(run), str(run)],
                          capture_output=True, text=True)  # a folder that is no fork: one line, exit 2
     assert got.returncode == 2 and got.stderr.strip().count("\n") == 0 and "no readable fork.json" in got.stderr
 

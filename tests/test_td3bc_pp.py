@@ -462,7 +462,7 @@ def test_resume_with_more_updates_extends_a_finished_run(dataset, tmp_path):
 
 
 def test_resume_refuses_another_dataset_at_the_same_path(dataset, tmp_path):
-    """A rebuild on another CPU can give other arrays at the same path (docs/results/long/README.md): --resume
+    """A rebuild on another CPU can give other arrays at the same path (investigations/long/README.md): --resume
     compares the dataset's metadata (counts, average reward) with the run's and refuses a different one."""
     def write(path, z, meta):  # the two fields make_contaminated.py records
         meta = dict(meta, counts={"total": len(z["rewards"])}, average_reward=float(np.mean(z["rewards"], dtype=np.float64)))
@@ -551,12 +551,12 @@ def test_other_env_needs_a_flag_and_scores_with_its_own_reference(tmp_path):
     assert float(row["eval/normalized_score"]) == pytest.approx(expected)
 
 
-# ---------------------------------------------------------------- benchmarks/episodes.py (issue 22)
+# ---------------------------------------------------------------- investigations/episodes.py (issue 22)
 def test_fork_py_a_fork_that_changes_nothing_repeats_the_run_and_one_flag_changes_it(dataset, tmp_path):
-    """benchmarks/fork.py (issue 22's interventions): a fork continues from the run's own checkpoint (weights,
+    """investigations/fork.py (issue 22's interventions): a fork continues from the run's own checkpoint (weights,
     optimiser state, RNG), so with no flag changed it repeats the run's progress.csv exactly, and the flag it
     changes is the only difference; a fork that cannot be honest (seed, unknown flag) is refused, nothing written."""
-    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    sys.path.insert(0, os.path.join(ROOT, "investigations"))
     import fork as FK
     d = run(dataset, tmp_path, "r", "--total-updates", "20", "--eval-every", "10", "--save-every", "20", "--seed", "6")
     at20 = str(tmp_path / "at20.pt")
@@ -585,9 +585,9 @@ def test_fork_py_a_fork_that_changes_nothing_repeats_the_run_and_one_flag_change
 
 
 def test_episodes_py_replays_the_runs_own_evaluation(dataset, tmp_path):
-    """benchmarks/episodes.py looks at where a run's episodes go; it must play the very episodes the run's
+    """investigations/episodes.py looks at where a run's episodes go; it must play the very episodes the run's
     evaluation played (the same actor, state normalisation and env seeds), so its returns are progress.csv's."""
-    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    sys.path.insert(0, os.path.join(ROOT, "investigations"))
     import episodes as E
     d = run(dataset, tmp_path, "r", "--total-updates", "20", "--eval-every", "20", "--save-every", "20",
             "--eval-episodes", "3")
@@ -605,7 +605,7 @@ def test_episodes_py_replays_the_runs_own_evaluation(dataset, tmp_path):
 def test_episodes_py_expert_steps_hand_over_after_n_steps(dataset, tmp_path):
     """--expert-steps N: the expert acts for each episode's first N steps, the run's actor after them (a
     hand-written loop of the same episodes); N = 0 is the run's own evaluation, N past the end the expert's."""
-    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    sys.path.insert(0, os.path.join(ROOT, "investigations"))
     import episodes as E
     d = run(dataset, tmp_path, "r", "--total-updates", "20", "--eval-every", "20", "--save-every", "20",
             "--eval-episodes", "2")
@@ -641,7 +641,7 @@ def test_episodes_py_expert_steps_hand_over_after_n_steps(dataset, tmp_path):
 
 
 def test_episodes_py_nearest_data_and_early_share_by_hand():
-    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    sys.path.insert(0, os.path.join(ROOT, "investigations"))
     import episodes as E
     X = np.array([[0, 0], [1, 0], [0, 2], [5, 5]], np.float32)
     share, dist = E.nearest_share(X, np.array([True, False, False, True]), np.array([0.1, 0.0], np.float32), 2)

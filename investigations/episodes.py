@@ -1,7 +1,7 @@
 """Where a td3bc_pp.py run's episodes go: each one's return, length, how it ended, how far it walked, and
 which training data lies near the states it visits.
 
-    python benchmarks/episodes.py RUN [--checkpoint PATH] [--episodes 10]
+    python investigations/episodes.py RUN [--checkpoint PATH] [--episodes 10]
         [--expert experts/walker2d_expert.pt [--expert-steps N]]
 
 RUN is a td3bc_pp.py run folder (any TD3 variant). The actor comes from RUN/checkpoint.pt (or --checkpoint,

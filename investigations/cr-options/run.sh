@@ -1,6 +1,8 @@
 #!/bin/bash
-# Issue 19: the four W combinations, walker2d ER7 seed 0, warm-up 10k + 10k RL updates.
-cd /work/main
+# The four W combinations, walker2d ER7 seed 0, warm-up 10k + 10k RL updates. Run from the repository root
+# (the committed first version named that machine's absolute paths: git show ac2bfb2:docs/results/cr-options/run.sh).
+cd "$(git rev-parse --show-toplevel)"
+mkdir -p runs/w19
 for combo in "behaviour weighted" "dataset weighted" "behaviour off" "dataset off"; do
   set -- $combo
   name="bear_pp__walker2d-ER7__s0__${1}__${2}"

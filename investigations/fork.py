@@ -1,10 +1,10 @@
 """Fork a td3bc_pp.py or bear_pp.py run at one of its checkpoints with flags changed, and compare the forks with
 the run itself over the same updates: an intervention on the run's own state.
 
-    python benchmarks/fork.py new RUN --checkpoint CKPT --set gp_k=3 [--set NAME=VALUE ...] --out FORK
+    python investigations/fork.py new RUN --checkpoint CKPT --set gp_k=3 [--set NAME=VALUE ...] --out FORK
         [--total-updates N]
     python td3bc_pp.py --resume FORK
-    python benchmarks/fork.py compare RUN FORK [FORK ...] [--md OUT]
+    python investigations/fork.py compare RUN FORK [FORK ...] [--md OUT]
 
 new: FORK gets RUN's config.json with the flags changed (NAME as in config.json, e.g. gp_k, gp_lambda, alpha,
 cr), its own run_name, runs_dir and total_updates, CKPT as its checkpoint.pt, and fork.json (the run, the
@@ -30,7 +30,7 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))  # report.py reads the run folders
 import bear_pp as B  # noqa: E402
 import report as RR  # noqa: E402
 import td3bc_pp as T  # noqa: E402

@@ -1,6 +1,6 @@
-"""Issue 19's comparison table: BEAR++ run folders with different --cr-action / --cr-warmup, side by side.
+"""The table of investigations/cr-options: BEAR++ run folders with different --cr-action / --cr-warmup, side by side.
 
-    python benchmarks/bear_w_table.py docs/results/cr-options
+    python investigations/bear_w_table.py investigations/cr-options
 
 Reads each run folder's config.json and progress.csv (every row: the evaluation at that update, and the
 means of the update metrics since the row before) and prints one Markdown row per evaluation.
@@ -35,4 +35,4 @@ def main(folder):
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1] if len(sys.argv) > 1 else "docs/results/cr-options"))
+    sys.exit(main(sys.argv[1] if len(sys.argv) > 1 else "investigations/cr-options"))

@@ -1,9 +1,12 @@
 #!/bin/bash
-# Issue 19: as off.sh, but the two resumes start as soon as the shared warm-up (pid 29719) has ended.
-R=/work/main/runs/w19; B=$R/bear_pp__walker2d-ER7__s0__behaviour__off; D=$R/bear_pp__walker2d-ER7__s0__dataset__off
+# Copies the shared warm-up of the two `off` runs (README.md) and resumes both to 20,000, as soon as that
+# warm-up (pid 29719 then) has ended. Paths as in lane.sh (the first version named that machine's absolute
+# paths: git show ac2bfb2:docs/results/cr-options/off2.sh).
+T="$(git rev-parse --show-toplevel)/runs"
+R=$T/w19; B=$R/bear_pp__walker2d-ER7__s0__behaviour__off; D=$R/bear_pp__walker2d-ER7__s0__dataset__off
 while kill -0 29719 2>/dev/null; do sleep 10; done
 echo "$(date -u +%FT%T) end shared warm-up (pid 29719)" >> $R/times.log
-cd /work/frozen
+cd "$T/frozen"
 rm -rf $D && cp -r $B $D && python - "$D" <<'PY'
 import json, os, sys
 p = os.path.join(sys.argv[1], "config.json"); c = json.load(open(p))
