@@ -70,7 +70,7 @@ class RunData:
     path: str
     rows: list  # progress.csv rows, values as floats (nan where empty or not a number); EPISODES: a tuple
     config: dict  # config.json, or None
-    done: bool  # policy.pt exists
+    done: bool  # finished(): reached its planned updates
 
     def series(self, key):
         """(steps, values) of one CSV column, finite values only."""
@@ -112,9 +112,19 @@ def read_json(path):
         return None
 
 
+def finished(path, config, rows):
+    """Whether a run is done: it was evaluated at the updates its config.json asks for (total_updates; the
+    trainers evaluate at their last update, and --resume --total-updates N rewrites it); without that
+    number, whether it wrote policy.pt (its last file). So a committed run needs no policy.pt to count."""
+    n = config.get("total_updates") if isinstance(config, dict) else None
+    if isinstance(n, int) and not isinstance(n, bool):
+        return any(r["step"] >= n for r in rows)
+    return os.path.isfile(os.path.join(path, "policy.pt"))
+
+
 def _run(name, variant, task, setting, seed, path):
-    return RunData(name, variant, task, setting, int(seed), path, read_progress(os.path.join(path, "progress.csv")),
-                   read_json(os.path.join(path, "config.json")), os.path.isfile(os.path.join(path, "policy.pt")))
+    rows, config = read_progress(os.path.join(path, "progress.csv")), read_json(os.path.join(path, "config.json"))
+    return RunData(name, variant, task, setting, int(seed), path, rows, config, finished(path, config, rows))
 
 
 def plain_run(path):
@@ -250,8 +260,9 @@ def collapse(cell):
 
 
 LONG_AFTER = 150_000  # the study's length: the "past 150k" section covers runs that go beyond it
-LONG_UNTIL = 500_000  # issue 22's length: the figure's axis reaches it, so a run's remaining part shows as a gap
-HELD, FALL_POINTS = 3, 30.0  # issue 22: a drop of > 30 points from a plateau that lasts >= 3 evaluations
+# The long runs' length (investigations/long): the figure's axis reaches it, so a run's remaining part shows as a gap
+LONG_UNTIL = 500_000
+HELD, FALL_POINTS = 3, 30.0  # a fall: a drop of > 30 points from a plateau that lasts >= 3 evaluations
 FAILED_BELOW = 50.0  # an evaluation episode "failed" below half the reference expert's normalised score
 FALL_RULE = (f"a plateau is a level a run held for {HELD} consecutive evaluations (the lowest of the {HELD}); a fall is "
              f"a later stretch of {HELD} consecutive evaluations that all lie more than {FALL_POINTS:g} points below "
@@ -327,7 +338,7 @@ def long_runs(runs, last=5):
     return out
 
 
-# What issue 22 asks to look at when a run falls: the critic, the actor, the episodes.
+# What to look at when a run falls: the critic, the actor, the episodes.
 AT_FALL = [("losses/critic", "TD loss", "{:.1f}"), ("diag/q_expert_mean", "Q expert a", "{:.0f}"),
            ("diag/q_nonexpert_mean", "Q non-expert a", "{:.0f}"),
            ("diag/grad_norm_policy_nonexpert", "‖∇ₐQ₁‖ at π, non-expert s", "{:.1f}"),
@@ -516,7 +527,8 @@ def speeds(folders):
         for rec in (manifest or {}).get("runs", []):
             path = os.path.join(folder, "runs", rec.get("name", ""))
             cfg = read_json(os.path.join(path, "config.json")) or {}
-            if rec.get("wall_s_total") and os.path.isfile(os.path.join(path, "policy.pt")) and cfg.get("total_updates"):
+            if rec.get("wall_s_total") and cfg.get("total_updates") and \
+                    finished(path, cfg, read_progress(os.path.join(path, "progress.csv"))):
                 by.setdefault(rec["variant"], []).append(cfg["total_updates"] / rec["wall_s_total"])
     return {s: (len(v), sorted(v)[len(v) // 2]) for s, v in by.items()}
 
@@ -653,7 +665,9 @@ def have_matplotlib():
         return False
 
 
-EXPORT_FILES = ("config.json", "progress.csv", "q_values.npz", "policy.pt")
+# What a page is made from: the flags, the evaluations and the Q values of Fig. 6. The policies and
+# checkpoints stay in the study folder (a committed study would cost 0.3 MB per run more with policy.pt).
+EXPORT_FILES = ("config.json", "progress.csv", "q_values.npz")
 
 
 def export_study(study, dest):
@@ -699,7 +713,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("folder", nargs="+", help="study folders (reproduce.py --out) or folders of trainer runs")
     p.add_argument("--export", type=str, default=None, metavar="DIR",
-                   help="copy the study's small files (no checkpoints, logs, datasets) into DIR and write no report")
+                   help="copy the study's small files (study.json and each run's config.json, progress.csv, "
+                        "q_values.npz; no policies, checkpoints, logs, datasets) into DIR and write no report")
     p.add_argument("--long", action="append", default=[], metavar="DIR",
                    help="folder of runs beyond 150k updates for the past-150k section only (not pooled in Table 1)")
     p.add_argument("--final-evals", type=int, default=10, help="K: final evaluations per seed in the score")

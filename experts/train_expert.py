@@ -20,8 +20,9 @@ the file) is the one to report. `--add-heldout FILE` adds it to a policy file pi
 
 Ctrl-C (SIGINT) or SIGTERM ends the current step, writes a checkpoint and prints how to continue;
 `--resume RUN_DIR` (same flags) continues exactly where it stopped. A run resumed from an older
-checkpoint (one without the random-number and env states, such as experts/training/) continues
-from the checkpoint with reseeded random numbers; without buffer.npz it first refills the buffer.
+checkpoint (one without the random-number and env states, such as those of experts/training/, kept in
+git: experts/README.md) continues from the checkpoint with reseeded random numbers; without buffer.npz
+it first refills the buffer.
 """
 import argparse
 import copy

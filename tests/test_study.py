@@ -448,6 +448,18 @@ def write_run(study, name, scores, done=True, diag=True, q=False, step=1000):
     return run
 
 
+def test_a_run_is_done_when_evaluated_at_its_planned_updates(tmp_path):
+    """Committed runs carry no policy.pt: a run is done when its progress.csv reaches config.json's
+    total_updates (the trainers evaluate at their last update); a run extended by --resume --total-updates
+    is not, though its policy.pt of the shorter length is there; without total_updates, policy.pt decides."""
+    run = write_run(tmp_path, "td3bc__walker2d-ER5__s0", [10, 20, 30], done=False)
+    rows = RR.read_progress(str(run / "progress.csv"))  # steps 1000, 2000, 3000
+    assert RR.finished(str(run), {"total_updates": 3000}, rows)
+    (run / "policy.pt").write_text("")
+    assert not RR.finished(str(run), {"total_updates": 4000}, rows)
+    assert RR.finished(str(run), None, rows) and not RR.finished(str(tmp_path), {}, rows)
+
+
 @pytest.fixture
 def hand_study(tmp_path):
     study = tmp_path / "hand"
@@ -790,7 +802,7 @@ def test_an_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path):
 
 
 def test_held_levels_plateau_and_fall_by_hand():
-    """Issue 22's rule: a plateau is the lowest of 3 consecutive evaluations; a fall is a later stretch of 3,
+    """The fall rule of the past-150k section: a plateau is the lowest of 3 consecutive evaluations; a fall is a later stretch of 3,
     all more than 30 points below an earlier plateau (not overlapping it)."""
     steps = [10_000 * (i + 1) for i in range(9)]
     #        10k 20k 30k 40k 50k 60k 70k 80k 90k
@@ -848,7 +860,7 @@ def write_long_run(folder, name, rows, total=500_000):
 
 
 def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
-    """Issue 22: runs in --long appear only in the past-150k section (not pooled in Table 1), runs started for
+    """Runs in --long appear only in the past-150k section (not pooled in Table 1), runs started for
     more than 150k appear with "reached of planned", and a run that falls gets the critic, actor and episode
     numbers of its plateau window and its fall stretch, each the mean over the window's 3 evaluations."""
     study = tmp_path / "study"
@@ -924,7 +936,7 @@ def test_fork_py_compare_by_hand(tmp_path, capsys):
 
 
 def test_report_past_150k_figure(tmp_path, monkeypatch):
-    """Issue 22's figure: per (task, setting) one panel with the seed mean over the seeds evaluated at each update
+    """The past-150k figure: per (task, setting) one panel with the seed mean over the seeds evaluated at each update
     (a seed that stopped earlier leaves the mean), the min–max band, each seed thin and labelled at its last
     evaluation, the 150k line, and the x axis to 500k. The drawn data is read back from the figure."""
     pytest.importorskip("matplotlib")
