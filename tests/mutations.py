@@ -190,7 +190,7 @@ MUTATIONS = [
     (BEAR, "log_alpha.clamp_(-5.0, 10.0)", "log_alpha.clamp_(-6.0, 10.0)", "log alpha lower clip moved"),
     (BEAR, "soft_update(critic_t, critic, args.tau)", "soft_update(critic_t, critic, 1 - args.tau)",
      "tau applied inversely"),
-    # ---- bear_pp.py: the CR options and rlkit's initialisation (issue 19)
+    # ---- bear_pp.py: the CR options and rlkit's initialisation (docs/bear.md)
     (BEAR, "if not args.cr or (warmup and args.cr_warmup == \"off\"):", "if not args.cr:",
      "--cr-warmup off ignored (W applied during the warm-up)"),
     (BEAR, "w = cr_weights((q1 + q2) / 2)", "w = cr_weights(q1)", "--cr-action dataset: W from Q1 alone"),

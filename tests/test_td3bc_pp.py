@@ -352,7 +352,7 @@ def test_bad_files(tmp_path, dataset):
         "action bound": (dict(good, actions=good["actions"] * np.float32(3)), "outside the action"),
         "metadata": (dict(good, metadata=np.array(json.dumps({"format": "other"}))), "format"),
         "metadata json": (dict(good, metadata=np.array("{not json")), "JSON"),
-        # JSON that is no object (issue 18: this gave td3bc_pp.py a traceback while bear_pp.py said why)
+        # JSON that is no object (this once gave td3bc_pp.py a traceback while bear_pp.py said why)
         "metadata list": (dict(good, metadata=np.array(json.dumps([1, 2]))), "expected format 'contaminated-v1'"),
     }
     for name, (arrays, match) in cases.items():
@@ -551,9 +551,9 @@ def test_other_env_needs_a_flag_and_scores_with_its_own_reference(tmp_path):
     assert float(row["eval/normalized_score"]) == pytest.approx(expected)
 
 
-# ---------------------------------------------------------------- investigations/episodes.py (issue 22)
+# ---------------------------------------------------------------- investigations/: fork.py and episodes.py
 def test_fork_py_a_fork_that_changes_nothing_repeats_the_run_and_one_flag_changes_it(dataset, tmp_path):
-    """investigations/fork.py (issue 22's interventions): a fork continues from the run's own checkpoint (weights,
+    """investigations/fork.py (investigations/interventions): a fork continues from the run's own checkpoint (weights,
     optimiser state, RNG), so with no flag changed it repeats the run's progress.csv exactly, and the flag it
     changes is the only difference; a fork that cannot be honest (seed, unknown flag) is refused, nothing written."""
     sys.path.insert(0, os.path.join(ROOT, "investigations"))
