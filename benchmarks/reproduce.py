@@ -55,10 +55,11 @@ _ALIASES = {"+gp": "td3bc_gp", "+cr": "td3bc_cr", "gp": "td3bc_gp", "cr": "td3bc
             "td3bc+gp": "td3bc_gp", "td3bc+cr": "td3bc_cr", "bear": "bear_ql", "bearql": "bear_ql"}
 # Updates per second of one run (one torch thread, evaluations included, the closed-form GP), the median of
 # the finished runs in docs/results/studies/ (150k updates, walker2d and halfcheetah): a 2-core Intel Xeon
-# (AVX-512) with two processes at a time, torch 2.13.0+cpu. BEAR from one run each.
-MEASURED_UPDATES_PER_S = {"bc": 127, "td3bc": 119, "td3bc_gp": 50, "td3bc_cr": 123, "td3bc_pp": 52,
+# (AVX-512) with one or two study runs at a time beside other jobs, torch 2.13.0+cpu. BEAR from one run each.
+# report.py's "Measured speed" in docs/results.md; tests/test_repository.py checks that they agree.
+MEASURED_UPDATES_PER_S = {"bc": 128, "td3bc": 88, "td3bc_gp": 50, "td3bc_cr": 123, "td3bc_pp": 52,
                           "bear_ql": 16, "bear_pp": 13}
-MEASURED_ON = "a 2-core Intel Xeon (AVX-512), two runs at a time, one torch thread each"
+MEASURED_ON = "a 2-core Intel Xeon (AVX-512), one or two runs at a time beside other jobs, one torch thread each"
 
 # ER-k: the final k*10 % of the expert data replaced by random transitions; EM: expert + medium data.
 PAPER_SETTINGS = {"ER1": 0.1, "ER3": 0.3, "ER5": 0.5, "ER7": 0.7, "EM": None}
