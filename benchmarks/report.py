@@ -608,7 +608,7 @@ def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_sc
                f"evaluations of each; episodes: lowest – highest return of their episodes (how many). Q of the "
                f"held-out dataset actions; ‖∇ₐQ₁‖ and divergence ‖π(s) − a‖² (75th percentile) on held-out states.", "",
                table(["Run", "Window", "Score", "Episodes", *(name for _, name, _ in AT_FALL)], at_fall)
-               ] if at_fall else [f"No run fell by the rule, so there is no table of diagnostics at a fall."]
+               ] if at_fall else ["No run fell by the rule, so there is no table of diagnostics at a fall."]
         groups = {}
         for r in beyond:
             groups.setdefault((r.task, r.setting), []).append(r)

@@ -32,6 +32,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATA_DIR = os.path.join(ROOT, "data")  # where built datasets go by default (--data-dir)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,7 +155,7 @@ def parse_dataset(spec):
     return task, f"ER{round(ratio * 10, 4):g}", ratio
 
 
-def plan_datasets(specs, files, size, data_dir=os.path.join(ROOT, "data")):
+def plan_datasets(specs, files, size, data_dir=DATA_DIR):
     """The study's datasets: `files` [(TASK:SETTING, path)] are prebuilt (--dataset-file); any other
     spec is built into <data_dir>/<task>-<setting>-<size>.npz."""
     prebuilt = {}
@@ -567,7 +568,7 @@ def parse_args(argv=None):
     p.add_argument("--eval-episodes", type=int, default=s.eval_episodes)
     p.add_argument("--save-every", type=int, default=s.save_every, help="checkpoint interval (resume points)")
     p.add_argument("--dataset-size", type=int, default=s.dataset_size, help="expert dataset size N (make_contaminated.py --size)")
-    p.add_argument("--data-dir", type=str, default=os.path.join(ROOT, "data"),
+    p.add_argument("--data-dir", type=str, default=DATA_DIR,
                    help="where built datasets go (per node, or a shared folder)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time (local pool; the CPUs of a local Ray); default 1")
     p.add_argument("--ray", type=str, default=None, metavar="auto|local|ADDRESS",

@@ -17,8 +17,7 @@ import time
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import td3bc_pp  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the trainers, imported by name
 
 OBS, ACT, B = 17, 6, 256
 # mode -> (script, extra flags)

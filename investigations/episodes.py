@@ -17,7 +17,6 @@ past the start?). It also prints what the dataset holds at its episodes' first s
 other transitions there, their mean ‖a‖², the run's critic's Q1 of them, and ‖mean action‖². --json writes
 all of it.
 """
-import argparse
 import dataclasses
 import json
 import os
