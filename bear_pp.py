@@ -4,7 +4,8 @@ Gao et al., "Robust Offline Reinforcement Learning with Gradient Penalty and Con
 (arXiv 2210.10469), on top of BEAR-QL (Kumar et al. 2019) as the paper ran it: rlkit's BEARTrainer
 in rail-berkeley/d4rl_evaluations (comments marked "rlkit" say where; docs/bear.md lists every
 difference). The file reads like the paper: flags, networks, the update (equations in order),
-evaluation, main loop; the infrastructure a reader can skip is below main(), behind a banner.
+evaluation, main loop; the infrastructure a reader can skip is below main(), behind a banner that
+says which of its names the method calls (copy the whole file to run it).
 
     BEAR++    python bear_pp.py --dataset runs/data/walker2d-ER7.npz --preset paper
     BEAR-QL   ... --gp-lambda 0 --no-cr        +GP only  ... --no-cr     +CR only  ... --gp-lambda 0
@@ -39,7 +40,7 @@ PAPER_PRESETS = {"walker2d": ("laplacian", 20.0, 1.0), "hopper": ("laplacian", 2
 
 
 # ----------------------------------------------------------------------------------------------
-# 1. Flags (the paper's and rlkit's defaults; docs/flags.md lists them all)
+# 1. Flags (the paper's and rlkit's defaults; docs/bear.md lists them all with their sources)
 # ----------------------------------------------------------------------------------------------
 def parse_args(argv=None):
     p = ArgumentParser(description="BEAR++ (BEAR-QL + gradient penalty + constraint relaxation)",
@@ -93,8 +94,9 @@ def parse_args(argv=None):
     g.add_argument("--gp-repeats", type=int, default=16, help="batch states repeated N times for GP")
     g.add_argument("--gp-actions", type=str, default="random", choices=["random", "policy", "dataset"],
                    help="GP actions: uniform in the action box (paper), pi(s), or the dataset action")
-    g.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=False,
-                   help="faster closed-form grad_a Q of the ReLU critic instead of double backward")
+    g.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=True,
+                   help="grad_a Q of the ReLU critic in closed form; --no-gp-closed-form: by double backward "
+                        "(the same values up to float rounding, slower)")
     g.add_argument("--cr", action=argparse.BooleanOptionalAction, default=True,
                    help="critic-weighted constraint relaxation of the MMD term (Eq. 13)")
     g.add_argument("--cr-action", type=str, default="behaviour", choices=["behaviour", "dataset"],
@@ -270,9 +272,10 @@ def gp_pairs(kind, s, a, actor, repeats, max_action):
 
 
 def action_gradients(critic, s, a, closed_form=False):
-    """(grad_a Q1(s, a), grad_a Q2(s, a)), differentiable w.r.t. the critic's weights.
-    Default: double backward (create_graph=True), each critic on its own leaf copy of the actions.
-    closed_form=True (--gp-closed-form): relu_mlp_input_grad, equal up to float rounding, faster."""
+    """(grad_a Q1(s, a), grad_a Q2(s, a)), differentiable w.r.t. the critic's weights, by one of two paths:
+    closed_form=True (the trainer's default, --gp-closed-form): relu_mlp_input_grad, for ReLU MLP critics;
+    closed_form=False (--no-gp-closed-form; any critic): double backward (create_graph=True), each critic
+    on its own leaf copy of the actions. Both give the same values up to float rounding (tested)."""
     if closed_form:
         return tuple(relu_mlp_input_grad(q, torch.cat([s, a], -1))[:, s.shape[1]:] for q in (critic.q1, critic.q2))
     a1, a2 = a.detach().clone().requires_grad_(True), a.detach().clone().requires_grad_(True)
@@ -516,7 +519,7 @@ def main(argv=None):
                 returns = evaluate(actor, critic, run.env, args.eval_episodes, args.seed + 100, obs_mean, obs_std,
                                    device, args.eval_samples)
                 diag, qs = diagnostics(actor, critic, held)
-                row = log.evaluation(state, it, returns, diag, qs)  # progress.csv; columns: docs/outputs.md
+                row = log.evaluation(state, it, returns, diag, qs)  # progress.csv; columns: docs/formats.md
                 phase = f"warm-up {it}/{args.warmup_steps}" if it <= args.warmup_steps else "RL"
                 print(f"update {it:>8}  {phase}  return {row['eval/return']:9.1f}  normalized "
                       f"{row['eval/normalized_score']:6.1f}  critic {row['losses/critic']:8.3f}  mmd {row['bear/mmd']:.4f}"
@@ -533,8 +536,12 @@ def main(argv=None):
 
 # ==============================================================================================
 # Infrastructure a reader can skip: errors, flag checks, the dataset, the run folder, checkpoints,
-# logging and signals. The blocks between "shared:" markers are identical in td3bc_pp.py and
-# bear_pp.py (tests/test_shared_blocks.py checks it); the rest is this script's own.
+# logging and signals. Skip it to read the method, but keep it in a copy that is to run: the parts
+# above call ten names defined below (ArgumentParser, UsageError, task_of, open_run, load_checkpoint,
+# save_checkpoint, save_policy, Logger, accumulate, StopOnSignal), and `python bear_pp.py` starts at
+# cli(), the last function. Sections 2-4 alone (networks, the update, evaluation) need only torch and
+# numpy. The blocks between "shared:" markers are identical in td3bc_pp.py and bear_pp.py
+# (tests/test_shared_blocks.py checks it); the rest is this script's own.
 # ==============================================================================================
 def check_flags(args):
     positive = ["total_updates", "batch_size", "target_samples", "mmd_samples", "gp_every", "gp_repeats",
@@ -558,7 +565,10 @@ CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
 # policy.pt: the actor's last layer gives 2 * act_dim values, the first half the mean of u;
 # the deterministic action is max_action * tanh(mean)
 POLICY_OUTPUT, POLICY_HEADS = "tanh_gaussian", 2
-LEGACY_DEFAULTS = {"init": "torch"}  # runs made before --init existed used PyTorch's default init
+# Flags whose default differs from what runs made before the flag (or the default) existed did: those runs
+# resume with these values. Runs before --init used PyTorch's default init; runs before --gp-closed-form became
+# the default used double backward.
+LEGACY_DEFAULTS = {"init": "torch", "gp_closed_form": False}
 
 
 # ---- shared: errors and checks ----------------------------------------------------------------
@@ -826,7 +836,7 @@ def accumulate(stats, metrics):
 
 
 class Logger:
-    """progress.csv (CSV_FIELDS), optional TensorBoard and wandb, and the stdout line (docs/outputs.md)."""
+    """progress.csv (CSV_FIELDS), optional TensorBoard and wandb, and the stdout line (docs/formats.md)."""
 
     def __init__(self, run, start):
         self.run, self.writer, self.t_last, self.it_last = run, None, time.time(), start

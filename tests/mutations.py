@@ -190,7 +190,7 @@ MUTATIONS = [
     (BEAR, "log_alpha.clamp_(-5.0, 10.0)", "log_alpha.clamp_(-6.0, 10.0)", "log alpha lower clip moved"),
     (BEAR, "soft_update(critic_t, critic, args.tau)", "soft_update(critic_t, critic, 1 - args.tau)",
      "tau applied inversely"),
-    # ---- bear_pp.py: the CR options and rlkit's initialisation (issue 19)
+    # ---- bear_pp.py: the CR options and rlkit's initialisation (docs/bear.md)
     (BEAR, "if not args.cr or (warmup and args.cr_warmup == \"off\"):", "if not args.cr:",
      "--cr-warmup off ignored (W applied during the warm-up)"),
     (BEAR, "w = cr_weights((q1 + q2) / 2)", "w = cr_weights(q1)", "--cr-action dataset: W from Q1 alone"),
@@ -200,7 +200,7 @@ MUTATIONS = [
      "rlkit init: fan from the input width instead of rlkit's size(0)"),
     (BEAR, "for net, bound in ((actor.net, 1e-3),", "for net, bound in ((actor.net, 3e-3),",
      "rlkit init: actor's last layer +-3e-3 instead of 1e-3"),
-    # ---- bear_pp.py: the VAE keeps PyTorch's default init under --init rlkit, as rlkit's VAEPolicy (issue 33)
+    # ---- bear_pp.py: the VAE keeps PyTorch's default init under --init rlkit, as rlkit's VAEPolicy
     (BEAR, "for net, bound in ((actor.net, 1e-3), (critic.q1, 3e-3), (critic.q2, 3e-3)):",
      "for net, bound in ((actor.net, 1e-3), (critic.q1, 3e-3), (critic.q2, 3e-3), (vae.encoder, 3e-3),\n"
      "                           (vae.decoder, 3e-3)):",

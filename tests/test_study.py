@@ -136,15 +136,19 @@ def test_passthrough_flags(tmp_path):
     ds = RP.plan_datasets(["walker2d:ER5"], [], 1000)
     runs = RP.build_commands(["td3bc_pp", "bear_pp"], ds, [0], RP.Scale(), str(tmp_path), extra=["--batch-size", "64"],
                              extra_td3bc=["--gp-every", "3"], extra_bear=["--warmup-steps", "10"],
-                             gp_closed_form=True, preset="paper")
+                             preset="paper")
     td3, bear = runs[0].command, runs[1].command
     assert flag(td3, "--preset") == "paper" and flag(bear, "--preset") == "paper"
     assert flag(td3, "--batch-size") == "64" and flag(bear, "--batch-size") == "64"
     assert flag(td3, "--gp-every") == "3" and "--gp-every" not in bear
     assert flag(bear, "--warmup-steps") == "10" and "--warmup-steps" not in td3
-    assert "--gp-closed-form" in td3
+    assert not any("closed-form" in a for a in td3 + bear)  # the closed form is the trainers' default
+    double = RP.build_commands(["td3bc_pp", "bear_pp"], ds, [0], RP.Scale(), str(tmp_path), gp_closed_form=False)
+    assert "--no-gp-closed-form" in double[0].command
     with open(os.path.join(ROOT, "bear_pp.py")) as f:  # passed to bear_pp.py only if it defines the flag
-        assert ("--gp-closed-form" in bear) == ('"--gp-closed-form"' in f.read())
+        assert ("--no-gp-closed-form" in double[1].command) == ('"--gp-closed-form"' in f.read())
+    assert RP.parse_args([]).gp_closed_form and RP.parse_args(["--gp-closed-form"]).gp_closed_form
+    assert not RP.parse_args(["--no-gp-closed-form"]).gp_closed_form
 
 
 def test_skip_resume_restart(tmp_path):
@@ -365,7 +369,7 @@ def test_expert_policy_file_is_the_bundled_one_unless_the_named_file_is_the_reco
     assert RR._policy_file(str(lone), None) == str(lone)
 
 
-@pytest.mark.parametrize("page", ["docs/results.md", "docs/results/long/report.md"])
+@pytest.mark.parametrize("page", ["docs/results.md", "investigations/long/report.md"])
 def test_committed_pages_are_what_report_py_makes_of_the_committed_runs(page, tmp_path, monkeypatch):
     """Every number on the results pages comes from the committed run files: the command on a page's
     "Written by" line, run again on them (into a scratch folder), writes the same page, line for line."""
@@ -390,7 +394,7 @@ def test_exported_studies_in_docs_are_not_git_ignored():
     # An export under docs/results/studies/ holds a runs/ folder; an ignore rule for runs/ anywhere
     # (instead of the top-level /runs/) once kept a whole exported study out of the repository.
     for name in RR.EXPORT_FILES:
-        path = f"docs/results/studies/any-study/runs/td3bc__walker2d-ER5__s0/{name}"
+        path = os.path.join("docs", "results", "studies", "a-study-not-made", "runs", "td3bc__walker2d-ER5__s0", name)
         res = subprocess.run(["git", "check-ignore", "-q", path], cwd=ROOT)
         assert res.returncode == 1, f"{path} is git-ignored: an exported study would not be committed"
     assert subprocess.run(["git", "check-ignore", "-q", "runs/study/study.json"], cwd=ROOT).returncode == 0
@@ -442,6 +446,18 @@ def write_run(study, name, scores, done=True, diag=True, q=False, step=1000):
                  q_expert=rng.normal(3, 1, (n, 30)).astype(np.float32),
                  q_nonexpert=rng.normal(1, 1, (n, 40)).astype(np.float32))
     return run
+
+
+def test_a_run_is_done_when_evaluated_at_its_planned_updates(tmp_path):
+    """Committed runs carry no policy.pt: a run is done when its progress.csv reaches config.json's
+    total_updates (the trainers evaluate at their last update); a run extended by --resume --total-updates
+    is not, though its policy.pt of the shorter length is there; without total_updates, policy.pt decides."""
+    run = write_run(tmp_path, "td3bc__walker2d-ER5__s0", [10, 20, 30], done=False)
+    rows = RR.read_progress(str(run / "progress.csv"))  # steps 1000, 2000, 3000
+    assert RR.finished(str(run), {"total_updates": 3000}, rows)
+    (run / "policy.pt").write_text("")
+    assert not RR.finished(str(run), {"total_updates": 4000}, rows)
+    assert RR.finished(str(run), None, rows) and not RR.finished(str(tmp_path), {}, rows)
 
 
 @pytest.fixture
@@ -786,7 +802,7 @@ def test_an_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path):
 
 
 def test_held_levels_plateau_and_fall_by_hand():
-    """Issue 22's rule: a plateau is the lowest of 3 consecutive evaluations; a fall is a later stretch of 3,
+    """The fall rule of the past-150k section: a plateau is the lowest of 3 consecutive evaluations; a fall is a later stretch of 3,
     all more than 30 points below an earlier plateau (not overlapping it)."""
     steps = [10_000 * (i + 1) for i in range(9)]
     #        10k 20k 30k 40k 50k 60k 70k 80k 90k
@@ -844,7 +860,7 @@ def write_long_run(folder, name, rows, total=500_000):
 
 
 def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
-    """Issue 22: runs in --long appear only in the past-150k section (not pooled in Table 1), runs started for
+    """Runs in --long appear only in the past-150k section (not pooled in Table 1), runs started for
     more than 150k appear with "reached of planned", and a run that falls gets the critic, actor and episode
     numbers of its plateau window and its fall stretch, each the mean over the window's 3 evaluations."""
     study = tmp_path / "study"
@@ -885,9 +901,10 @@ def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
 
 
 def test_fork_py_compare_by_hand(tmp_path, capsys):
-    """benchmarks/fork.py compare: over the evaluations after the fork's update up to the last one all of them
+    """investigations/fork.py compare: over the evaluations after the fork's update up to the last one all of them
     have, the mean score, evaluations below 60, episodes below 50 normalised with the dataset's reference scores
     (400, 4400: return 400 + 40 x scores x) and the largest drop of the whole curve by FALL_RULE."""
+    sys.path.insert(0, os.path.join(ROOT, "investigations"))
     import fork as FK
 
     def rows(scores, episodes):
@@ -913,13 +930,13 @@ def test_fork_py_compare_by_hand(tmp_path, capsys):
     # fork b: 70, 20, 30 (two below 60); episodes 70 70 | 10 30 | 20 40 -> 4 below 50; 91 - 70 = 21, no fall
     assert f"| `{b}` | alpha 2.5 → 0.5 | 3 | 40.0 | 2 | 4 of 6 | 21.0 (20k → 50k) |" in table
     assert table in capsys.readouterr().out
-    got = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "fork.py"), "compare", str(run), str(run)],
+    got = subprocess.run([sys.executable, os.path.join(ROOT, "investigations", "fork.py"), "compare", str(run), str(run)],
                          capture_output=True, text=True)  # a folder that is no fork: one line, exit 2
     assert got.returncode == 2 and got.stderr.strip().count("\n") == 0 and "no readable fork.json" in got.stderr
 
 
 def test_report_past_150k_figure(tmp_path, monkeypatch):
-    """Issue 22's figure: per (task, setting) one panel with the seed mean over the seeds evaluated at each update
+    """The past-150k figure: per (task, setting) one panel with the seed mean over the seeds evaluated at each update
     (a seed that stopped earlier leaves the mean), the min–max band, each seed thin and labelled at its last
     evaluation, the 150k line, and the x axis to 500k. The drawn data is read back from the figure."""
     pytest.importorskip("matplotlib")
