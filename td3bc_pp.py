@@ -14,9 +14,11 @@ Eq. 10 the gradient penalty, Eq. 12 the min-max weight W, Eq. 14 TD3+BC with con
 """
 import argparse
 import csv
+import io
 import json
 import math
 import os
+import shlex
 import shutil
 import signal
 import sys
@@ -34,7 +36,7 @@ PAPER_PRESETS = {"walker2d": (2.5, 1.0), "hopper": (2.5, 1.0), "halfcheetah": (2
 
 
 # ----------------------------------------------------------------------------------------------
-# 1. Flags (the paper's defaults; docs/flags.md lists them all)
+# 1. Flags (the paper's defaults; docs/td3bc_pp.md lists them with their sources)
 # ----------------------------------------------------------------------------------------------
 def parse_args(argv=None):
     p = ArgumentParser(description="TD3BC++ (TD3+BC + gradient penalty + constraint relaxation)",
@@ -531,19 +533,25 @@ def eval_env(args, data, meta):
 
 
 # ---- shared: the run folder, checkpoints and the policy file ----------------------------------
+LOCK_FILE = "run.lock"  # in each run folder: the pid of the process writing it (lock_run)
+HELD_LOCKS = {}  # path -> open file of each run.lock this process holds (the flock lasts while it is open)
+
+
 def open_run(args, script):
     """Resolve the flags (--resume: the saved ones), read the dataset, make the env, and create or
-    reopen the run folder with its config.json. Returns what main() needs as a namespace."""
+    reopen the run folder with its config.json. Returns what main() needs as a namespace. Nothing is
+    written before every check has passed, nor in a folder a live process holds (lock_run; for
+    --resume in load_checkpoint, after its checks of the run's files)."""
+    longer = False
     if args.resume:
         config_path = os.path.join(args.resume, "config.json")
         if not os.path.isfile(config_path):
             raise UsageError(f"'{args.resume}' is not a run folder (no config.json); pass the folder "
                              f"printed by the run you want to continue")
-        with open(config_path) as f:
-            saved = json.load(f)
-        if args.total_updates not in (None, saved["total_updates"]):
-            saved["total_updates"] = args.total_updates  # continue to another length; remember it
-            atomic_write(config_path, lambda p: write_text(p, json.dumps(saved, indent=2)))
+        saved = read_config(config_path)
+        longer = args.total_updates not in (None, saved["total_updates"])
+        if longer:  # continue to another length; load_checkpoint records it in config.json
+            saved["total_updates"] = args.total_updates
         # A flag added after the run started takes the value that versions before it used.
         args = argparse.Namespace(**{**vars(parse_args([])), **LEGACY_DEFAULTS, **saved, "resume": args.resume,
                                      "device": args.device})
@@ -565,35 +573,138 @@ def open_run(args, script):
     env, env_id, max_action, ref, ref_source = eval_env(args, data, meta)
     name = args.run_name or f"{meta.get('setting', 'dataset')}__{script}__{args.seed}__{int(time.time())}"
     run_dir = args.resume or os.path.join(args.runs_dir, name)
-    if not args.resume:
-        if os.path.exists(run_dir) and not args.overwrite:
-            raise UsageError(f"run folder '{run_dir}' exists; " + (
-                f"continue it with --resume {run_dir}" if os.path.isfile(os.path.join(run_dir, "checkpoint.pt"))
-                else "it has no checkpoint to resume: start it again in place with --overwrite")
-                + ", or pick another --run-name")
-        if os.path.exists(run_dir):
-            if not os.path.isfile(os.path.join(run_dir, "config.json")):
-                raise UsageError(f"'{run_dir}' is not a run folder (no config.json), so --overwrite leaves it "
-                                 f"alone; pick another --run-name")
-            shutil.rmtree(run_dir)
-        os.makedirs(run_dir)
+    if args.resume:
+        config = saved
+    else:
+        make_run_dir(run_dir, script, args.overwrite)
         args.run_name, args.env_id = name, env_id
         config = dict(vars(args), algo=algo_name(args), dataset_metadata=meta)
         atomic_write(os.path.join(run_dir, "config.json"), lambda p: write_text(p, json.dumps(config, indent=2)))
-    with open(os.path.join(run_dir, "config.json")) as f:
-        config = json.load(f)
     print(f"{algo_name(args)} on {meta.get('setting', args.dataset)} ({len(data['rewards'])} transitions, env "
           f"{env_id}, device {device}) -> {run_dir}; normalized scores use reference scores from {ref_source}")
     return argparse.Namespace(args=args, script=script, device=device, data=data, env=env, max_action=max_action,
-                              ref=ref, dir=run_dir, config=config, ckpt_path=os.path.join(run_dir, "checkpoint.pt"))
+                              ref=ref, dir=run_dir, config=config, ckpt_path=os.path.join(run_dir, "checkpoint.pt"),
+                              longer=longer)
+
+
+def read_config(path):
+    """A run folder's config.json for --resume, checked: a JSON object with the keys every run writes,
+    holding each flag as the parser gives it. A damaged file is refused, never used or rewritten."""
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+        if not isinstance(saved, dict):
+            raise ValueError(f"it holds a JSON {type(saved).__name__}, not an object")
+        missing = [k for k in ("dataset", "total_updates", "run_name", "env_id", "algo") if k not in saved]
+        if missing or not isinstance(saved.get("dataset_metadata", {}), dict):
+            raise ValueError(f"no {', '.join(missing)}" if missing else "dataset_metadata is not an object")
+        defaults, argv = vars(parse_args([])), []
+        for key, value in saved.items():  # each flag that is not at its default, as a command line gives it
+            if key in defaults and not (value == defaults[key] and type(value) is type(defaults[key])):
+                flag = "--" + key.replace("_", "-")
+                if isinstance(value, bool):
+                    argv.append(flag if value else "--no-" + flag[2:])
+                else:
+                    argv.append(f"{flag}={'' if value is None else value}")
+        parsed = vars(parse_args(argv))
+        wrong = [k for k in saved if k in defaults and parsed[k] != saved[k]]
+        if wrong:
+            raise ValueError(f"{', '.join(wrong)} hold no flag values")
+    except (OSError, ValueError, UsageError) as e:  # JSON and encoding errors are ValueErrors
+        raise UsageError(f"'{path}' is damaged ({str(e).removesuffix('; see --help')}); repair it by hand "
+                         f"(docs/formats.md) or start the run again under another --run-name")
+    return saved
+
+
+def lock_run(run_dir):
+    """Hold run_dir/run.lock until the run ends (unlock_run): an exclusive flock, which the system also
+    frees when the process ends, however it ends; the file holds the pid. A folder another live
+    process holds is refused. (No flock on Windows: there folders are not guarded.)"""
+    try:
+        import fcntl
+    except ImportError:
+        return
+    path = os.path.realpath(os.path.join(run_dir, LOCK_FILE))
+    try:
+        f = open(path, "a+")
+    except OSError as e:
+        raise UsageError(f"cannot write in the run folder '{run_dir}' ({e.strerror or e}); pass a --runs-dir "
+                         f"(or --resume a copy of the folder) you can write to")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        pid = f.read().strip() or "?"
+        f.close()
+        if pid == str(os.getpid()):  # this process holds it already (main() called again, or the other trainer's)
+            return
+        raise UsageError(f"run folder '{run_dir}' is being written by process {pid}, which is still running; "
+                         f"leave it to finish or stop it (kill -INT {pid}), or pick another --run-name")
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    HELD_LOCKS[path] = f
+
+
+def unlock_run(run_dir):
+    """The run has ended: give its folder's lock back (a process that ends gives it back anyway)."""
+    f = HELD_LOCKS.pop(os.path.realpath(os.path.join(run_dir, LOCK_FILE)), None)
+    if f:
+        f.close()
+
+
+def make_run_dir(run_dir, script, overwrite):
+    """Create the run folder and lock it; an existing one only with --overwrite (emptied, lock kept), and
+    never a folder that is no run folder or that a live process holds."""
+    exists = os.path.exists(run_dir)
+    if exists and not os.path.isfile(os.path.join(run_dir, "config.json")):
+        raise UsageError(f"'{run_dir}' exists and is not a run folder (no config.json), so it is left alone; "
+                         f"pick another --run-name")
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"cannot create the run folder '{run_dir}' ({e.strerror or e}); pass a --runs-dir "
+                         f"you can write to")
+    lock_run(run_dir)
+    if exists and not overwrite:
+        unlock_run(run_dir)
+        raise UsageError(f"run folder '{run_dir}' exists; " + (
+            f"continue it with: python {script}.py --resume {shlex.quote(run_dir)}"
+            if os.path.isfile(os.path.join(run_dir, "checkpoint.pt"))
+            else "it has no checkpoint to resume: start it again in place with --overwrite")
+            + ", or pick another --run-name")
+    for entry in os.listdir(run_dir) if exists else []:  # --overwrite: all but the lock this process holds
+        path = os.path.join(run_dir, entry)
+        if entry == LOCK_FILE:
+            continue
+        if os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path)
+        else:
+            os.remove(path)
 
 
 def load_checkpoint(run, nets, opts, tensors=None):
-    """For --resume: nets, optimisers, named tensors, the RNG and the logs from checkpoint.pt, loaded
-    in place. Returns the training state (step 0 and empty logs for a new run)."""
+    """For --resume: lock the folder, load nets, optimisers, named tensors, the RNG and the logs from
+    checkpoint.pt in place, check progress.csv against them, then record a new --total-updates in
+    config.json. Returns the training state (step 0 and empty logs for a new run)."""
     state = {"step": 0, "rows": [], "q_history": {"step": [], "expert": [], "nonexpert": []}, "stats": {}}
     if not run.args.resume:
         return state
+    lock_run(run.dir)
+    try:
+        read_checkpoint(run, nets, opts, tensors, state)
+    except UsageError:
+        unlock_run(run.dir)
+        raise
+    if run.longer:
+        atomic_write(os.path.join(run.dir, "config.json"), lambda p: write_text(p, json.dumps(run.config, indent=2)))
+    print(f"resumed {run.dir} at update {state['step']}")
+    return state
+
+
+def read_checkpoint(run, nets, opts, tensors, state):
+    """load_checkpoint's reading and checks: a damaged checkpoint.pt or progress.csv is refused."""
     again = f"start it again in place: its first command (flags in {run.dir}/config.json) with --overwrite"
     if not os.path.isfile(run.ckpt_path):
         raise UsageError(f"'{run.dir}' has no checkpoint.pt (it stopped before its first save); {again}")
@@ -604,16 +715,37 @@ def load_checkpoint(run, nets, opts, tensors=None):
         with torch.no_grad():
             for key, tensor in (tensors or {}).items():
                 tensor.copy_(ckpt[key])
+        torch.set_rng_state(ckpt["rng_cpu"].cpu())  # map_location moved it
+        if run.device.type == "cuda" and "rng_cuda" in ckpt:
+            torch.cuda.set_rng_state(ckpt["rng_cuda"].cpu())
+        state.update(step=int(ckpt["step"]), stats=dict(ckpt["stats"]), rows=json.loads(ckpt["rows"]),
+                     q_history=json.loads(ckpt["q_history"]))
     except Exception as e:
         raise UsageError(f"cannot load '{run.ckpt_path}' ({type(e).__name__}: {e}); it is damaged or from "
                          f"another version: {again}")
-    torch.set_rng_state(ckpt["rng_cpu"].cpu())  # map_location moved it
-    if run.device.type == "cuda" and "rng_cuda" in ckpt:
-        torch.cuda.set_rng_state(ckpt["rng_cuda"].cpu())
-    state.update(step=ckpt["step"], stats=ckpt["stats"], rows=json.loads(ckpt["rows"]),
-                 q_history=json.loads(ckpt["q_history"]))
-    print(f"resumed {run.dir} at update {state['step']}")
-    return state
+    if state["step"] > run.args.total_updates:
+        raise UsageError(f"'{run.ckpt_path}' is at update {state['step']}, past --total-updates "
+                         f"{run.args.total_updates}; pass --total-updates {state['step']} or more")
+    check_progress(os.path.join(run.dir, "progress.csv"), state["rows"], state["step"])
+
+
+def check_progress(path, rows, step):
+    """--resume: progress.csv must be the file this run wrote: the checkpoint's rows, then at most rows
+    past its update (evaluations after the checkpoint, made again). Missing, it is rebuilt."""
+    if not os.path.exists(path):
+        return
+    head = csv_text(rows)
+    try:
+        with open(path, newline="") as f:
+            text = f.read()
+        later = list(csv.reader(io.StringIO(text[len(head):]))) if text.startswith(head) else None
+        ok = later is not None and all(len(r) == len(CSV_FIELDS) and int(r[0]) > step for r in later)
+    except (OSError, ValueError, csv.Error):
+        ok = False
+    if not ok:
+        raise UsageError(f"'{path}' is not the progress.csv of this run's checkpoint at update {step} (damaged, "
+                         f"edited or another run's); move it away and resume again: its rows up to update {step} "
+                         f"are rebuilt from the checkpoint")
 
 
 def save_checkpoint(run, step, nets, opts, state, tensors=None):
@@ -720,14 +852,21 @@ class Logger:
     def close(self):
         if self.writer:
             self.writer.close()
+        unlock_run(self.run.dir)
         print(f"done: {self.run.dir}/policy.pt, progress.csv")
+
+
+def csv_text(rows):
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=CSV_FIELDS, extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    return out.getvalue()
 
 
 def write_csv(path, rows):
     with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
+        f.write(csv_text(rows))
 
 
 class StopOnSignal:
@@ -753,8 +892,9 @@ class StopOnSignal:
               f"(again to stop at once)", file=sys.stderr, flush=True)
 
     def exit(self, run, it):
+        unlock_run(run.dir)
         print(f"interrupted at update {it}; checkpoint saved; continue with: python {run.script}.py --resume "
-              f"{run.dir}", flush=True)
+              f"{shlex.quote(run.dir)}", flush=True)
         return 130
 
 

@@ -65,7 +65,7 @@ PAPER_SETTINGS = {"ER1": 0.1, "ER3": 0.3, "ER5": 0.5, "ER7": 0.7, "EM": None}
 LOCAL_TASKS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5"}
 TASK_ALIASES = {"walker": "walker2d", "cheetah": "halfcheetah"}
 DEFAULT_DATASETS = ["walker2d:ER5", "walker2d:ER7", "halfcheetah:ER7"]
-STALE_OK = ("config.json", "progress.csv", "q_values.npz")  # what a run writes before its first checkpoint
+STALE_OK = ("config.json", "progress.csv", "q_values.npz", "run.lock")  # what a run writes before its first checkpoint
 
 
 class UsageError(Exception):

@@ -465,7 +465,10 @@ def test_short_run_files_determinism_and_resume(tmp_path):
     rc, out, err = finish(start(["--dataset", "d.npz", "--run-name", "c", *short], tmp_path))
     assert rc == 0, err
     c = tmp_path / "runs" / "c"
-    (c / "progress.csv").write_text("damaged")  # rebuilt from the checkpoint's rows
+    (c / "progress.csv").write_text("damaged")  # refused and left alone; once moved away, rebuilt from the checkpoint
+    rc, out, err = finish(start(["--resume", str(c), "--total-updates", "40"], tmp_path))
+    assert rc == 2 and "move it away" in err and (c / "progress.csv").read_text() == "damaged", err
+    (c / "progress.csv").unlink()
     rc, out, err = finish(start(["--resume", str(c), "--total-updates", "40"], tmp_path))
     assert rc == 0, err
     assert "resumed" in out
@@ -483,7 +486,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
     damaged = tmp_path / "damaged"  # a run folder whose checkpoint is not a checkpoint
     damaged.mkdir()
     saved = vars(bear_pp.parse_args(["--dataset", "good.npz", "--run-name", "damaged"]))
-    (damaged / "config.json").write_text(json.dumps({**saved, "env_id": "Hopper-v5", "total_updates": 100}))
+    (damaged / "config.json").write_text(json.dumps({**saved, "env_id": "Hopper-v5", "total_updates": 100, "algo": "BEAR++"}))
     (damaged / "checkpoint.pt").write_bytes(b"not a checkpoint")
     cases = {"missing file": ["--dataset", "nope.npz"],
              "missing key": ["--dataset", "nokey.npz"],

@@ -303,7 +303,10 @@ def test_interrupted_run_resumes_to_the_same_rows(dataset, tmp_path, monkeypatch
     assert [r["step"] for r in read_csv(os.path.join(b, "progress.csv"))] == ["100"]
     assert not os.path.exists(os.path.join(b, "policy.pt"))
     with open(os.path.join(b, "progress.csv"), "w") as f:
-        f.write("damaged")  # the resumed run must rebuild its rows from the checkpoint
+        f.write("damaged")  # refused, left as it is (test_run_folders.py); once moved away, rebuilt from the checkpoint
+    with pytest.raises(T.UsageError, match="move it away"):
+        T.main(["--resume", b])
+    os.remove(os.path.join(b, "progress.csv"))
     assert T.main(["--resume", b]) == 0
     assert open(os.path.join(a, "progress.csv")).read() == open(os.path.join(b, "progress.csv")).read()
 
@@ -504,7 +507,7 @@ def test_run_folder_without_checkpoint_restarts_in_place_with_overwrite(dataset,
         T.main(["--resume", str(tmp_path / "x")])
     assert T.main(base + ["--overwrite"]) == 0
     assert read_csv(str(tmp_path / "x" / "progress.csv"))[0]["step"] == "10"
-    with pytest.raises(T.UsageError, match="continue it with --resume"):
+    with pytest.raises(T.UsageError, match="continue it with: python td3bc_pp.py --resume"):
         T.main(base)
     (tmp_path / "plain").mkdir()  # not a run folder: --overwrite must not delete it
     with pytest.raises(T.UsageError, match="not a run folder"):
