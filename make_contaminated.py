@@ -22,6 +22,7 @@ import json
 import math
 import os
 import re
+import shlex
 import sys
 import tempfile
 import time
@@ -78,6 +79,7 @@ SETTINGS["EM"] = ("medium", None, None)
 # [0, 1e6) of hopper-medium-expert-v0 equal hopper-expert-v0); the file itself says nothing about it.
 MEDIUM_EXPERT_SPLIT = 1_000_000
 DEFAULT_POLICY_NOISE = 0.1  # see docs/datasets.md, "Rollout noise"
+ACTION_TOLERANCE = 1e-4  # actions this far outside the action box are clipped, further out refused (as the trainers)
 SOURCE_TYPES = "d4rl:PATH, d4rl-v0:NAME, minari:ID, npz:PATH, random:ENV_ID or policy:PATH"
 
 
@@ -109,6 +111,9 @@ def parse_args(argv=None):
     p.add_argument("--policy-noise", type=float, default=None,
                    help="std of the Gaussian action noise of policy: rollouts, as a fraction of max_action "
                         f"(default: the policy file's rollout_noise, else {DEFAULT_POLICY_NOISE})")
+    p.add_argument("--clip-actions", action=argparse.BooleanOptionalAction, default=False,
+                   help=f"clip actions more than {ACTION_TOLERANCE:g} outside the env's action box (counted in "
+                        "clipped_actions) instead of refusing them")
     p.add_argument("--non-expert-part", type=str, choices=("first", "last"), default=None,
                    help="take the first or last n non-expert transitions (default: last for cloned data)")
     p.add_argument("--medium-expert-split", type=int, default=MEDIUM_EXPERT_SPLIT,
@@ -284,10 +289,11 @@ def recipe(args):
 def local_policy(folder, task, level):
     path = os.path.join(folder, f"{task}_{level}.pt")
     if not os.path.isfile(path):
-        env_id = TASKS[task].env_id
-        raise UsageError(f"the bundled policy {path} is not there yet; train it with `python experts/train_expert.py "
-                         f"--env-id {env_id} --seed 1` then `python experts/train_expert.py --pick-{level} "
-                         f"runs/expert-{env_id}-s1 --out {path}`, or pass --expert policy:PATH")
+        env_id, script = TASKS[task].env_id, "experts/train_expert.py"
+        train = shlex.join(["python", script, "--env-id", env_id, "--seed", "1"])
+        pick = shlex.join(["python", script, f"--pick-{level}", f"runs/expert-{env_id}-s1", "--out", path])
+        raise UsageError(f"the bundled policy {path} is not there yet; train it with `{train}` then `{pick}`, "
+                         f"or pass --expert policy:PATH")
     return f"policy:{path}"
 
 
@@ -340,9 +346,15 @@ def build(args):
     else:
         data = mix_replace(expert.data, other.data if other else None, ratio, part, n_total)
 
-    # D4RL data may overshoot the bounds; the simulator clips controls anyway, so we clip too and count
-    # it (a deviation from D4RL, which does not).
-    clipped = int(np.sum((data["actions"] < low) | (data["actions"] > high)))
+    # Actions up to ACTION_TOLERANCE outside the bounds are rounding: clipped and counted (D4RL leaves
+    # them). Further out they are data of another action box, refused as the trainers refuse them,
+    # unless --clip-actions (the simulator clips controls too).
+    beyond = np.abs(data["actions"] - np.clip(data["actions"], low, high))
+    if beyond.max(initial=0.0) > ACTION_TOLERANCE and not args.clip_actions:
+        raise UsageError(f"{int(np.sum(beyond > ACTION_TOLERANCE)):,} action entries lie up to {beyond.max():.3g} "
+                         f"outside the action box [{np.min(low):g}, {np.max(high):g}] of {env_id}; check that the "
+                         f"sources are data of this env, or pass --clip-actions to clip them")
+    clipped = int(np.sum(beyond > 0))
     if clipped:
         print(f"warning: clipped {clipped:,} action entries to the action bounds of {env_id}", file=sys.stderr)
         data["actions"] = np.clip(data["actions"], low, high).astype(np.float32)
