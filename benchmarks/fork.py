@@ -23,6 +23,7 @@ import hashlib
 import json
 import math
 import os
+import shlex
 import shutil
 import sys
 
@@ -97,7 +98,7 @@ def new_fork(run, checkpoint, sets, out, total_updates=None):
     with open(checkpoint, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()
     info = {"format": "fork-v1", "run": run, "update": step, "checkpoint": checkpoint, "checkpoint_sha256": digest,
-            "changed": changed, "resume": f"python {trainer.__name__}.py --resume {out}"}
+            "changed": changed, "resume": f"python {trainer.__name__}.py --resume {shlex.quote(out)}"}
     tmp = f"{os.path.normpath(out)}.{os.getpid()}.tmp"
     try:
         os.makedirs(tmp)

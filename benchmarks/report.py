@@ -547,7 +547,7 @@ def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_sc
         cells[row] = {s: make_cell([r for r in mine if r.variant == s], final_evals) for s in variants
                       if any(r.variant == s for r in mine)}
         experts[row] = expert_reference(row[0], mine, expert_scores or {}, read_datasets)
-    names = " ".join(R.cmd_path(f) for f, _ in folders)
+    names = " ".join(shlex.quote(R.cmd_path(f)) for f, _ in folders)
     command = command or f"python benchmarks/report.py {names} --final-evals {final_evals}"
 
     def paper_row(t, s):
