@@ -241,8 +241,9 @@ def test_networks_at_update_0(module, runs):
                     "critic_t": critic.state_dict()}
         lrs = {"actor": 1e-3, "critic": 2e-3}
     else:
-        nets, _ = B.make_nets(11, 3, 1.0, "rlkit", torch.device("cpu"))
+        nets, _ = B.make_nets(11, 3, 1.0, "rlkit", torch.device("cpu"))  # rlkit's init: test_reference_bear_pp.py
         expected = {k: v.state_dict() for k, v in nets.items()}
+        expected["critic_t"] = expected["critic"]
         assert torch.equal(seen["log_alpha"], torch.zeros(()))
         lrs = {"actor": 1e-3, "critic": 2e-3, "vae": 5e-4, "alpha": 4e-3}
     assert set(seen["nets"]) == set(expected)
