@@ -5,12 +5,14 @@
     python tests/mutations.py --with-existing # also run tests/test_td3bc_pp.py / test_bear_pp.py
     python tests/mutations.py --list
 
-For each mutation (file, exact old string, new string, description) the project's scripts and
-tests are copied to a temporary folder, the old string is replaced there (it must occur exactly
-once, or the script stops: the list has to follow the code), and `python -m pytest -q -x` runs
-the test files of the mutated script in the copy. A mutation is CAUGHT when a test fails, and
-SURVIVED when all pass; the exit code is 1 if any survived. The unmutated copy must pass first.
-This file is not a test module (pytest collects test_*.py only) and changes nothing in the repo.
+For each mutation (file, exact old string, new string, description[, tests]) the project's scripts,
+tests and docs/*.md are copied to a temporary folder, the old string is replaced there (it must
+occur exactly once, or the script stops: the list has to follow the code), and `python -m pytest
+-q -x` runs, in the copy, the mutation's own tests (a tuple of test files or node ids, the tests
+written to catch it) or else the test files of the mutated script (TESTS). A mutation is CAUGHT
+when a test fails, and SURVIVED when all pass; the exit code is 1 if any survived. The unmutated
+copy must pass the same tests first. This file is not a test module (pytest collects test_*.py
+only) and changes nothing in the repo.
 """
 import argparse
 import os
@@ -202,6 +204,221 @@ MUTATIONS = [
      "rlkit init: actor's last layer +-3e-3 instead of 1e-3"),
 ]
 
+# Issue 34: defaults, data semantics and protocol, run folders; each mutation names the test that catches it.
+MC = "make_contaminated.py"
+DEFAULTS = ("tests/test_defaults.py",)
+PROTOCOL, FOLDERS = "tests/test_data_protocol.py", "tests/test_run_folders.py"
+TERMINALS = (PROTOCOL + "::test_terminals_stop_bootstrapping_and_timeouts_do_not",)
+D4RL_RULE = (PROTOCOL + "::test_d4rl_rule_keeps_terminal_rows_and_drops_time_limit_rows",)
+HELD_OUT = (PROTOCOL + "::test_held_out_transitions_never_train_and_are_the_diagnostics",)
+NORM_STATS = (PROTOCOL + "::test_state_normalisation_uses_the_training_transitions_only",)
+TOP_PERCENT = (PROTOCOL + "::test_top_percent_trains_on_the_highest_reward_transitions",)
+UPDATE_0 = (PROTOCOL + "::test_networks_at_update_0",)
+EVAL_SEEDS = (PROTOCOL + "::test_evaluation_episode_i_starts_from_env_seed_seed_plus_100_plus_i",)
+EVAL_RNG = (PROTOCOL + "::test_evaluating_leaves_the_training_unchanged",)
+EVAL_REPLAY = (PROTOCOL + "::test_td3bc_evaluation_replays_from_policy_file",)
+SCORE = (PROTOCOL + "::test_normalised_score_uses_the_datasets_reference_scores",)
+REF_SCORES = (PROTOCOL + "::test_d4rl_reference_scores_agree_with_d4rl",)
+CONFIG = (FOLDERS + "::test_damaged_config_json_is_refused_and_nothing_changes",)
+CHECKPOINT = (FOLDERS + "::test_damaged_checkpoint_is_refused_and_nothing_changes",)
+PROGRESS = (FOLDERS + "::test_progress_csv_must_be_the_checkpoints",)
+UNWRITABLE = (FOLDERS + "::test_unwritable_runs_dir_is_one_line",)
+QUOTED = (FOLDERS + "::test_printed_commands_survive_a_path_with_a_space_and_a_quote",)
+QUOTED_MC = (FOLDERS + "::test_make_contaminated_commands_survive_a_path_with_a_space",)
+LIVE = (FOLDERS + "::test_a_folder_a_live_process_writes_is_left_alone",)
+ACTIONS = (FOLDERS + "::test_actions_far_outside_the_box_are_refused_like_the_trainers_refuse_them",)
+MUTATIONS += [
+    # ---- defaults (tests/test_defaults.py): a default that drifts from docs/td3bc_pp.md or docs/bear.md
+    (TD3, 'g.add_argument("--tau", type=float, default=0.005)', 'g.add_argument("--tau", type=float, default=0.01)',
+     "default tau 0.01 instead of TD3+BC's 0.005", DEFAULTS),
+    (TD3, 'g.add_argument("--gp-every", type=int, default=5,', 'g.add_argument("--gp-every", type=int, default=4,',
+     "default GP period 4 instead of the paper's N = 5", DEFAULTS),
+    (TD3, "alpha, gp_lambda = 2.5, 1.0", "alpha, gp_lambda = 2.5, 0.1",
+     "unset lambda_GP resolves to relocate's 0.1", DEFAULTS),
+    (TD3, "args.total_updates = 1_000_000 if args.total_updates is None", "args.total_updates = 100_000 if "
+     "args.total_updates is None", "default length 100k instead of the paper's 1M updates", DEFAULTS),
+    (TD3, '"door": (0.5, 1.0)', '"door": (0.2, 1.0)', "--preset paper: door alpha 0.2 (hammer's) instead of 0.5",
+     DEFAULTS),
+    (TD3, 'g.add_argument("--normalize-states", action=argparse.BooleanOptionalAction, default=True)',
+     'g.add_argument("--normalize-states", action=argparse.BooleanOptionalAction, default=False)',
+     "state normalisation off by default", DEFAULTS),
+    (TD3, 'g.add_argument("--eval-episodes", type=int, default=10)', 'g.add_argument("--eval-episodes", type=int, '
+     'default=5)', "5 evaluation episodes instead of the paper's 10", DEFAULTS),
+    (BEAR, 'g.add_argument("--lr-actor", type=float, default=1e-4)', 'g.add_argument("--lr-actor", type=float, '
+     'default=3e-4)', "BEAR actor learning rate 3e-4 (the critics') instead of rlkit's 1e-4", DEFAULTS),
+    (BEAR, 'g.add_argument("--warmup-steps", type=int, default=40_000,', 'g.add_argument("--warmup-steps", type=int, '
+     'default=10_000,', "BEAR warm-up 10k instead of rlkit's 40k", DEFAULTS),
+    (BEAR, 'g.add_argument("--eval-samples", type=int, default=100,', 'g.add_argument("--eval-samples", type=int, '
+     'default=10,', "BEAR evaluation samples 10 (rlkit's class default) instead of the launcher's 100", DEFAULTS),
+    (BEAR, 'g.add_argument("--mmd-samples", type=int, default=4,', 'g.add_argument("--mmd-samples", type=int, '
+     'default=5,', "BEAR MMD samples 5 (the original BEAR code's) instead of rlkit's 4", DEFAULTS),
+    (BEAR, 'kernel, sigma, gp_lambda = "laplacian", 20.0, 1.0', 'kernel, sigma, gp_lambda = "gaussian", 20.0, 1.0',
+     "unset kernel resolves to gaussian", DEFAULTS),
+    (BEAR, 'g.add_argument("--init", type=str, default="rlkit",', 'g.add_argument("--init", type=str, '
+     'default="torch",', "BEAR init PyTorch's instead of rlkit's by default", DEFAULTS),
+    (BEAR, '"door": ("gaussian", 50.0, 1.0)', '"door": ("gaussian", 20.0, 1.0)',
+     "--preset paper: door sigma 20 instead of the launcher's 50", DEFAULTS),
+    # ---- data semantics (tests/test_data_protocol.py): terminals, timeouts and the D4RL rule
+    (TD3, 'ND = 1.0 - torch.as_tensor(train["terminals"], device=device)',
+     'ND = 1.0 - torch.as_tensor(train["terminals"] | train["timeouts"], device=device)',
+     "timeouts stop bootstrapping like terminals", TERMINALS),
+    (BEAR, 'ND = 1.0 - torch.as_tensor(train["terminals"], device=device)',
+     'ND = 1.0 - torch.as_tensor(train["terminals"] | train["timeouts"], device=device)',
+     "timeouts stop bootstrapping like terminals", TERMINALS),
+    (TD3, 'S, S2 = norm(train["observations"]), norm(train["next_observations"])',
+     'S, S2 = norm(train["observations"]), norm(np.roll(train["observations"], -1, 0))',
+     "next state taken from the next row", TERMINALS),
+    (BEAR, 'S, S2 = norm(train["observations"]), norm(train["next_observations"])',
+     'S, S2 = norm(train["observations"]), norm(np.roll(train["observations"], -1, 0))',
+     "next state taken from the next row", TERMINALS),
+    (MC, "keep = ~np.asarray(timeouts).reshape(-1).astype(bool)[: n - 1]",
+     "keep = ~(np.asarray(timeouts).reshape(-1).astype(bool) | terminals)[: n - 1]",
+     "D4RL rule drops terminal rows like time-limit rows", D4RL_RULE),
+    (MC, "keep = ~np.asarray(timeouts).reshape(-1).astype(bool)[: n - 1]", "keep = np.ones(n - 1, dtype=bool)",
+     "D4RL rule keeps time-limit rows", D4RL_RULE),
+    (MC, '"terminals": done, "timeouts": stops & ~done}', '"terminals": done | stops, "timeouts": stops & ~done}',
+     "D4RL rule marks a cut terminal", D4RL_RULE),
+    # ---- which transitions train (tests/test_data_protocol.py)
+    (TD3, "        keep[idx] = False\n", "", "held-out transitions trained on too",
+     HELD_OUT),
+    (BEAR, "        keep[idx] = False\n", "", "held-out transitions trained on too",
+     HELD_OUT),
+    (TD3, '("nonexpert", ~data["is_expert"])', '("nonexpert", data["is_expert"])',
+     "non-expert diagnostics held out from the expert transitions",
+     HELD_OUT),
+    (BEAR, "size=min(diag_size, len(idx) // 10)", "size=min(diag_size, len(idx) // 5)",
+     "a fifth of each class held out instead of a tenth",
+     HELD_OUT),
+    (TD3, 'obs = torch.as_tensor(train["observations"], device=device)',
+     'obs = torch.as_tensor(run.data["observations"], device=device)',
+     "normalisation statistics from the whole file, held-out rows included",
+     NORM_STATS),
+    (TD3, "train, held = split_data(run.data, args.diag_size, args.top_percent, args.seed)",
+     "train, held = split_data(run.data, args.diag_size, None, args.seed)", "--top-percent ignored",
+     TOP_PERCENT),
+    (TD3, 'n_top = max(1, int(round(len(train["rewards"]) * top_percent / 100)))',
+     'n_top = max(1, int(len(train["rewards"]) * top_percent / 100))', "%BC count truncated instead of rounded",
+     TOP_PERCENT),
+    (TD3, 'top = np.sort(np.argsort(-train["rewards"], kind="stable")[:n_top])',
+     'top = np.sort(np.argsort(train["rewards"], kind="stable")[:n_top])', "%BC keeps the lowest rewards",
+     TOP_PERCENT),
+    # ---- the networks at update 0 (tests/test_data_protocol.py)
+    (TD3, "    torch.manual_seed(args.seed)\n", "    torch.manual_seed(0)\n", "networks seeded with 0, not --seed",
+     UPDATE_0),
+    (BEAR, "    torch.manual_seed(args.seed)\n", "    torch.manual_seed(0)\n", "networks seeded with 0, not --seed",
+     UPDATE_0),
+    (TD3, "    actor_t.load_state_dict(actor.state_dict())\n", "", "target actor starts at other random weights",
+     UPDATE_0),
+    (TD3, "    critic_t.load_state_dict(critic.state_dict())\n", "", "target critic starts at other random weights",
+     UPDATE_0),
+    (BEAR, "    critic_t.load_state_dict(critic.state_dict())\n", "", "target critic starts at other random weights",
+     UPDATE_0),
+    (TD3, '"critic": torch.optim.Adam(critic.parameters(), lr=args.lr_critic)}',
+     '"critic": torch.optim.Adam(critic.parameters(), lr=args.lr_actor)}', "critic Adam takes --lr-actor",
+     UPDATE_0),
+    (BEAR, '"vae": torch.optim.Adam(nets["vae"].parameters(), lr=args.lr_vae)',
+     '"vae": torch.optim.Adam(nets["vae"].parameters(), lr=args.lr_critic)', "VAE Adam takes --lr-critic",
+     UPDATE_0),
+    (BEAR, "return nets, nn.Parameter(torch.zeros((), device=device))",
+     "return nets, nn.Parameter(torch.ones((), device=device))", "log alpha starts at 1 (alpha = e)",
+     UPDATE_0),
+    # ---- evaluation and the normalised score (tests/test_data_protocol.py)
+    (TD3, "returns = evaluate(actor, run.env, args.eval_episodes, args.seed + 100,",
+     "returns = evaluate(actor, run.env, args.eval_episodes, args.seed,", "evaluation env seeds without the + 100",
+     EVAL_SEEDS),
+    (TD3, "obs, _ = env.reset(seed=seed + i)", "obs, _ = env.reset(seed=seed) if i == 0 else env.reset()",
+     "only the first evaluation episode seeded",
+     EVAL_SEEDS),
+    (BEAR, "returns = evaluate(actor, critic, run.env, args.eval_episodes, args.seed + 100,",
+     "returns = evaluate(actor, critic, run.env, args.eval_episodes, args.seed + 1000,",
+     "evaluation env seeds seed + 1000", EVAL_SEEDS),
+    (BEAR, "candidates = actor.sample(s, n_samples, generator)[0]", "candidates = actor.sample(s, n_samples)[0]",
+     "evaluation samples drawn from the training's random stream",
+     EVAL_RNG),
+    (TD3, "s = (torch.as_tensor(obs, dtype=torch.float32, device=device) - obs_mean) / obs_std",
+     "s = torch.as_tensor(obs, dtype=torch.float32, device=device)", "evaluation acts on unnormalised states",
+     EVAL_REPLAY),
+    (TD3, '"eval/return_std": float(np.std(returns))', '"eval/return_std": float(np.std(returns, ddof=1))',
+     "eval/return_std with ddof 1", EVAL_REPLAY),
+    (TD3, '"eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min)',
+     '"eval/normalized_score": (ret - ref_min) / (ref_max - ref_min)', "normalised score a fraction, not x 100",
+     SCORE),
+    (BEAR, '"eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min)',
+     '"eval/normalized_score": 100 * ret / ref_max', "normalised score without the reference minimum",
+     SCORE),
+    (TD3, 'float(high[0]), (float(meta["ref_min_score"]), float(meta["ref_max_score"])), \\',
+     'float(high[0]), D4RL_REF_SCORES[task_of(env_id)], \\', "scores from D4RL's table, not the dataset's own",
+     SCORE),
+    (BEAR, 'float(high[0]), (float(meta["ref_min_score"]), float(meta["ref_max_score"])), \\',
+     'float(high[0]), D4RL_REF_SCORES[task_of(env_id)], \\', "scores from D4RL's table, not the dataset's own",
+     SCORE),
+    (MC, '"hopper": Task("Hopper-v5", -20.272305, 3234.3,', '"hopper": Task("Hopper-v5", -20.272305, 3234.0,',
+     "hopper's reference maximum rounded", REF_SCORES),
+    (TD3, '"walker2d": (1.629008, 4592.3)', '"walker2d": (1.629008, 4592.0)', "walker2d's reference maximum rounded",
+     REF_SCORES),
+    # ---- run folders (tests/test_run_folders.py)
+    (TD3, "        saved = read_config(config_path)\n", "        saved = json.load(open(config_path))\n",
+     "config.json used unchecked on --resume", CONFIG),
+    (BEAR, "        wrong = [k for k in saved if k in defaults and parsed[k] != saved[k]]\n", "        wrong = []\n",
+     "config.json values that parse but differ (text for a number) accepted",
+     CONFIG),
+    (TD3, 'for k in ("dataset", "total_updates", "run_name", "env_id", "algo") if k not in saved]',
+     'for k in ("dataset", "total_updates") if k not in saved]', "config.json without algo accepted",
+     CONFIG),
+    (TD3, "            saved[\"total_updates\"] = args.total_updates\n",
+     "            saved[\"total_updates\"] = args.total_updates\n"
+     "            atomic_write(config_path, lambda p: write_text(p, json.dumps(saved, indent=2)))\n",
+     "--total-updates written into config.json before the checkpoint is checked",
+     CHECKPOINT),
+    (BEAR, "    except Exception as e:\n        raise UsageError(f\"cannot load '{run.ckpt_path}'",
+     "    except (RuntimeError, OSError) as e:\n        raise UsageError(f\"cannot load '{run.ckpt_path}'",
+     "a checkpoint without some key ends in a KeyError traceback",
+     CHECKPOINT),
+    (TD3, '    if state["step"] > run.args.total_updates:', "    if False:",
+     "a checkpoint past --total-updates accepted", CHECKPOINT),
+    (TD3, '    check_progress(os.path.join(run.dir, "progress.csv"), state["rows"], state["step"])\n', "",
+     "progress.csv not checked on --resume", PROGRESS),
+    (BEAR, "int(r[0]) > step for r in later", "int(r[0]) >= step for r in later",
+     "a second row at the checkpoint's update accepted", PROGRESS),
+    (TD3, "    if run.longer:\n", "    if False:\n", "a longer --total-updates never recorded in config.json",
+     PROGRESS),
+    (TD3, "        os.makedirs(run_dir, exist_ok=True)\n    except OSError as e:",
+     "        os.makedirs(run_dir, exist_ok=True)\n    except ValueError as e:",
+     "an unwritable runs directory ends in a traceback", UNWRITABLE),
+    (BEAR, '        f = open(path, "a+")\n    except OSError as e:',
+     '        f = open(path, "a+")\n    except ValueError as e:',
+     "an unwritable run folder ends in a traceback on --resume", UNWRITABLE),
+    (TD3, "--resume {shlex.quote(run_dir)}", "--resume {run_dir}", "'exists' message's command not shell-quoted",
+     QUOTED),
+    (BEAR, 'f"{shlex.quote(run.dir)}", flush=True)', 'f"{run.dir}", flush=True)',
+     "Ctrl-C's 'continue with' command not shell-quoted",
+     QUOTED),
+    (MC, "pick = shlex.join(", 'pick = " ".join(', "make_contaminated.py's advice command not shell-quoted",
+     QUOTED_MC),
+    (TD3, "        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)\n", "        pass\n", "no lock on the run folder",
+     LIVE),
+    (BEAR, "    HELD_LOCKS[path] = f\n", "    f.close()\n", "the lock given back at once",
+     LIVE),
+    (TD3, "    lock_run(run_dir)\n    if exists and not overwrite:", "    if exists and not overwrite:",
+     "a new run (or --overwrite) does not check the folder's lock", LIVE),
+    (BEAR, "    lock_run(run.dir)\n    try:\n", "    try:\n", "--resume does not check the folder's lock",
+     LIVE),
+    (MC, "if beyond.max(initial=0.0) > ACTION_TOLERANCE and not args.clip_actions:", "if False:",
+     "actions far outside the box clipped without a word",
+     ACTIONS),
+    (MC, "ACTION_TOLERANCE = 1e-4", "ACTION_TOLERANCE = 1e-2", "action tolerance 1e-2 instead of the trainers' 1e-4",
+     ACTIONS),
+    (MC, "clipped = int(np.sum(beyond > 0))", "clipped = int(np.sum(beyond > ACTION_TOLERANCE))",
+     "clipped_actions counts only the far entries",
+     ACTIONS),
+    (MC, "> ACTION_TOLERANCE and not args.clip_actions:", "> ACTION_TOLERANCE:", "--clip-actions ignored",
+     ACTIONS),
+    (TD3, 'if np.abs(data["actions"]).max() > high.max() + 1e-4:',
+     'if np.abs(data["actions"]).max() > high.max() + 1e-2:',
+     "the trainer accepts actions 1e-2 outside the box",
+     ACTIONS),
+]
+
 IGNORE = shutil.ignore_patterns(".git", "runs", "data", "docs", "experts", "benchmarks", "__pycache__",
                                 ".pytest_cache", ".benchmarks", "*.pyc")
 
@@ -250,33 +467,40 @@ def main():
     keys = None if args.k is None else args.k.lower().split("|")
     chosen = [m for m in MUTATIONS if keys is None or any(k in (m[0] + " " + m[3]).lower() for k in keys)]
     if args.list:
-        for i, (file, old, new, desc) in enumerate(chosen, 1):
+        for i, (file, old, new, desc, *_) in enumerate(chosen, 1):
             print(f"{i:3d} {file:12s} {desc}\n      - {old!r}\n      + {new!r}")
         return 0
     tmp = tempfile.mkdtemp(prefix="mutations-")
     work = os.path.join(tmp, "repo")
     shutil.copytree(ROOT, work, ignore=IGNORE)
-    for file, old, _, _ in chosen:  # every old string must match before anything runs
+    for doc in os.listdir(os.path.join(ROOT, "docs")):  # the tables tests/test_defaults.py reads
+        if doc.endswith(".md"):
+            os.makedirs(os.path.join(work, "docs"), exist_ok=True)
+            shutil.copy2(os.path.join(ROOT, "docs", doc), os.path.join(work, "docs", doc))
+    for file, old, *_ in chosen:  # every old string must match before anything runs
         read_checked(os.path.join(work, file), old)
-    files_of = {f: TESTS[f] + (EXISTING[f] if args.with_existing else []) for f in TESTS}
+
+    def tests_of(mutation):
+        file = mutation[0]
+        own = list(mutation[4]) if len(mutation) > 4 else TESTS[file]
+        return own + (EXISTING.get(file, []) if args.with_existing else [])
     t_start = time.time()
     try:
-        for file in sorted({m[0] for m in chosen}):
-            rc, info = run_tests(work, files_of[file], args.timeout)
-            if rc != 0:
-                print(f"the unmutated {file} fails its tests ({info}); fix that first", file=sys.stderr)
-                return 2
-        print(f"baseline: the unmutated scripts pass "
-              f"{', '.join(sum((files_of[f] for f in sorted({m[0] for m in chosen})), []))}\n")
+        baseline = sorted({t for m in chosen for t in tests_of(m)})  # every test any chosen mutation runs
+        rc, info = run_tests(work, baseline, args.timeout * 2)
+        if rc != 0:
+            print(f"the unmutated scripts fail their tests ({info}); fix that first", file=sys.stderr)
+            return 2
+        print(f"baseline: the unmutated scripts pass {', '.join(baseline)}\n")
         survived, rows = [], []
-        for i, (file, old, new, desc) in enumerate(chosen, 1):
+        for i, (file, old, new, desc, *_) in enumerate(chosen, 1):
             original = os.path.join(work, file)
             backup = original + ".orig"
             shutil.copy2(original, backup)
             t0 = time.time()
             try:
                 apply(original, old, new)
-                rc, info = run_tests(work, files_of[file], args.timeout)
+                rc, info = run_tests(work, tests_of(chosen[i - 1]), args.timeout)
             finally:
                 shutil.move(backup, original)
             caught = rc != 0
