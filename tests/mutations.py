@@ -211,7 +211,7 @@ MUTATIONS = [
      "for net, bound in ((actor.net, 1e-3),):", "rlkit init: the critics left at PyTorch's default init"),
 ]
 
-# Issue 34: defaults, data semantics and protocol, run folders; each mutation names the test that catches it.
+# Around the update: defaults, data semantics and protocol, run folders; each mutation names the test that catches it.
 MC = "make_contaminated.py"
 DEFAULTS = ("tests/test_defaults.py",)
 PROTOCOL, FOLDERS = "tests/test_data_protocol.py", "tests/test_run_folders.py"
