@@ -43,7 +43,7 @@ class Variant:
     flags: tuple
 
 
-VARIANTS = {v.slug: v for v in (  # the paper's variants in table order (README "Baselines", docs/bear.md)
+VARIANTS = {v.slug: v for v in (  # the paper's variants in table order (README, "The lab"; docs/bear.md)
     Variant("bc", "BC", "td3bc_pp.py", ("--alpha", "0", "--gp-lambda", "0", "--no-cr")),
     Variant("td3bc", "TD3+BC", "td3bc_pp.py", ("--gp-lambda", "0", "--no-cr")),
     Variant("td3bc_gp", "TD3+BC+GP", "td3bc_pp.py", ("--no-cr",)),

@@ -113,7 +113,7 @@ class Critic(nn.Module):
 
 
 def policy_file(actor, env_id, obs_dim, act_dim, max_action, extra):
-    """The project's policy.pt dict (README): plain tensors, strings and numbers only."""
+    """The project's policy.pt dict (docs/formats.md): plain tensors, strings and numbers only."""
     return {"format": "policy-v1", "algo": "TD3", "env_id": env_id, "obs_dim": obs_dim,
             "act_dim": act_dim, "max_action": float(max_action), "hidden": [256, 256],
             "output": "tanh", "obs_mean": torch.zeros(obs_dim), "obs_std": torch.ones(obs_dim),
