@@ -17,6 +17,14 @@ def seeds_label(n):
     return f"{n} seed" if n == 1 else f"{n} seeds"
 
 
+def cr_note(slugs):
+    """What the divergence figure shows for the CR variants among slugs (the paper's Sec. 5), or None."""
+    base = {"td3bc_pp": "td3bc", "bear_pp": "bear_ql"}
+    names, bases = (" and ".join(R.VARIANTS[x].name for x in xs) for xs in (slugs, [base[s] for s in slugs]))
+    return (f"{names} diverging more on non-expert states than {bases} is CR's intended effect: its weight W "
+            f"relaxes the constraint towards low-Q (non-expert) dataset actions") if slugs else None
+
+
 def _updates_axis(ax, FuncFormatter):
     # One form for every tick: 0, 0.5k, 1k, 1.5k ... 150k (never "1k, 1200, 2k").
     ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: "0" if x == 0 else f"{x / 1000:g}k"))
@@ -81,9 +89,9 @@ def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_ke
     os.makedirs(plot_dir, exist_ok=True)
     made = []
 
-    def save(fig, name, title, caption):
+    def save(fig, name, title, caption, rect=None):
         path = os.path.join(plot_dir, name)
-        fig.tight_layout()
+        fig.tight_layout(rect=rect)
         fig.savefig(path, dpi=110)
         plt.close(fig)
         made.append((title, path, caption))
@@ -91,9 +99,12 @@ def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_ke
     def present(cells, slugs):
         return [s for s in slugs if s in cells and any(r.rows for r in cells[s].runs)]
 
-    def metrics_figure(families, cells, metrics, name, ylabel, title, caption):
+    def metrics_figure(families, cells, metrics, name, ylabel, title, caption, note=None):
+        """note: a line printed under the panels (and appended to the caption)."""
         if not families:
             return
+        if not any(len(cells[s].seeds) > 1 for fam in families for s in fam):
+            caption = caption.replace("mean over seeds", "one seed each")
         fig, axes = plt.subplots(1, len(families), figsize=(6.5 * len(families), 4.2), squeeze=False)
         drawn = False
         for ax, fam in zip(axes[0], families):
@@ -111,7 +122,9 @@ def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_ke
                 ax.legend(fontsize=7)
         if drawn:
             fig.suptitle(title, fontsize=10)
-            save(fig, name, title, caption)
+            if note:
+                fig.text(0.5, 0.01, note, ha="center", va="bottom", fontsize=8, wrap=True)
+            save(fig, name, title, caption + (f"; {note}" if note else ""), (0, 0.1, 1, 1) if note else None)
         else:
             plt.close(fig)
 
@@ -124,14 +137,18 @@ def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_ke
                 steps, mean, lo, hi = curve(cells[s].runs, SCORE)
                 if steps:
                     ax.plot(steps, mean, color=COLORS[s], label=f"{R.VARIANTS[s].name} ({seeds_label(len(cells[s].seeds))})")
-                    ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0)
+                    if len(cells[s].seeds) > 1:
+                        ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0)
             if experts.get(row) is not None:
                 ax.axhline(experts[row], color="k", linestyle=":", linewidth=1, label="expert score")
-            ax.set(ylabel="normalised score", title=f"{row[0]} {row[1]}: mean over seeds, min–max shaded")
+            several = [len(cells[s].seeds) > 1 for s in slugs]
+            title, caption = (("one seed each", "normalised score per evaluation; one seed each") if not any(several) else
+                              ("mean over seeds, min–max shaded", "normalised score per evaluation; line: mean over "
+                               "seeds, band: min–max over seeds" + ("" if all(several) else " (none for one seed)")))
+            ax.set(ylabel="normalised score", title=f"{row[0]} {row[1]}: {title}")
             _updates_axis(ax, FuncFormatter)
             ax.legend(fontsize=8)
-            save(fig, f"curves_{key}.png", f"Learning curves, {row[0]} {row[1]}",
-                 "normalised score per evaluation; line: mean over seeds, band: min–max over seeds")
+            save(fig, f"curves_{key}.png", f"Learning curves, {row[0]} {row[1]}", caption)
         metrics_figure([f for f in (present(cells, ["td3bc", "td3bc_gp", "td3bc_cr", "td3bc_pp"]),
                                     present(cells, ["bear_ql", "bear_pp"])) if f], cells,
                        [("diag/grad_norm_policy_nonexpert", "-", "non-expert states, at π(s)"),
@@ -144,7 +161,8 @@ def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_ke
                                ("diag/divergence_p75_expert", "--", "expert states")],
                        f"divergence_{key}.png", "divergence p75 of ‖π(s) − a‖²",
                        f"Divergence on expert vs non-expert states (Fig. 4), {row[0]} {row[1]}",
-                       "75th percentile of ‖π(s) − a‖² on held-out transitions; mean over seeds; log scale")
+                       "75th percentile of ‖π(s) − a‖² on held-out transitions; mean over seeds; log scale",
+                       cr_note([s for s in ("td3bc_pp", "bear_pp") if s in cells]))
 
     for pick in [hist_choice(rows, cells_by_row, r, setting_key) for r in (hist_rows or [None])]:
         if not pick:
@@ -165,13 +183,16 @@ def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_ke
                    xlabel="Q(s, a) of held-out dataset actions", ylabel="count")
             ax.legend(fontsize=8)
             ax = axes[1, col]
+            n = len(cells_by_row[row][slug].seeds)
+            several = n > 1
             for k, color, label in (("diag/q_expert_mean", "#1f77b4", "expert"),
                                     ("diag/q_nonexpert_mean", "#d62728", "non-expert")):
                 st, mean, lo, hi = curve(cells_by_row[row][slug].runs, k)
                 if st:
                     ax.plot(st, mean, color=color, label=f"mean Q, {label} actions")
-                    ax.fill_between(st, lo, hi, color=color, alpha=0.15, linewidth=0)
-            ax.set_ylabel("mean Q (seeds: min–max)")
+                    if several:
+                        ax.fill_between(st, lo, hi, color=color, alpha=0.15, linewidth=0)
+            ax.set_ylabel(f"mean Q ({seeds_label(n)}" + (", min–max shaded)" if several else ")"))
             _updates_axis(ax, FuncFormatter)
             ax.legend(fontsize=8)
         save(fig, qhist_name(row), f"Q values of expert vs non-expert actions (Fig. 6), {row[0]} {row[1]}",
@@ -196,8 +217,10 @@ def plot_long(groups, experts, plot_dir, long_after, until, curve):
         for s in [s for s in R.VARIANTS if any(r.variant == s for r in groups[row])]:
             runs = sorted((r for r in groups[row] if r.variant == s), key=lambda r: r.seed)
             steps, mean, lo, hi = curve(runs, SCORE)
-            ax.plot(steps, mean, color=COLORS[s], linewidth=2, label=f"{R.VARIANTS[s].name} ({seeds_label(len(runs))}): mean")
-            ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0, label="min–max over seeds")
+            ax.plot(steps, mean, color=COLORS[s], linewidth=2, label=f"{R.VARIANTS[s].name} ({seeds_label(len(runs))})"
+                    + (": mean" if len(runs) > 1 else ""))
+            if len(runs) > 1:
+                ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0, label="min–max over seeds")
             for r in runs:
                 x, y = r.series(SCORE)
                 ax.plot(x, y, color=COLORS[s], linewidth=0.7, alpha=0.6)
@@ -220,4 +243,4 @@ def plot_long(groups, experts, plot_dir, long_after, until, curve):
     plt.close(fig)
     return ("Learning curves past the study's length", path,
             f"normalised score per evaluation to {until // 1000}k updates; thick line: mean over the seeds evaluated "
-            f"there, band: min–max, thin lines: each seed")
+            f"there, band: min–max (where two or more seeds), thin lines: each seed")

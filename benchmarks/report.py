@@ -7,7 +7,8 @@
 A FOLDER is a reproduce.py study (STUDY/runs/<variant>__<task>-<setting>__s<seed>/) or any folder of plain
 trainer run folders (config.json + progress.csv; the cell is read from config.json). Several make one
 report; a run found twice is an error. Score: mean ± population std over the final K evaluations of
-every seed, pooled. Verdicts: COLLAPSE_RULE; ++ variants against the expert (its held-out evaluation in
+every seed, pooled; by default K follows each run's length (FINAL_RULE), so a short run is scored by its end,
+not by its whole curve. Verdicts: COLLAPSE_RULE; ++ variants against the expert (its held-out evaluation in
 the expert policy file, else the dataset's expert episodes). Missing numbers show as "—", never filled in.
 """
 import argparse
@@ -56,6 +57,7 @@ halfcheetah ER3 66.1±17.6 82.2±19.4 98.4±7.2 103.0±5.3 103.8±4.2
 halfcheetah ER5 30.1±15.5 43.4±20.8 90.1±9.7 100.3±8.3 105.2±2.2
 halfcheetah ER7 2.5±1.5 2.3±0.0 67.6±9.6 101.8±4.6 99.8±4.7
 """
+PAPER_ROWS_FROM = 100_000  # a tenth of the paper's 1M updates: shorter rows get no "paper" row (see the page text)
 PAPER = {(t, s, v): x.replace("±", " ± ") for t, s, *xs in (ln.split() for ln in PAPER_TABLE1.strip().splitlines())
          for v, x in zip(PAPER_COLUMNS, xs)}
 
@@ -226,9 +228,26 @@ class Cell:
         return sorted(r.seed for r in self.runs if r.series(SCORE)[0])
 
 
-def make_cell(runs, k):
-    cell = Cell(runs)
-    values = [v for r in runs for v in r.series(SCORE)[1][-k:]]
+FINAL_MAX = 10  # the paper's K: its final 10 evaluations, of 200 (1M updates, one every 5k)
+FINAL_RULE = (f"K = a fifth of the run's evaluations, at least 1 and at most {FINAL_MAX} (the paper's {FINAL_MAX} "
+              f"of its 200)")
+
+
+def final_k(n_evals):
+    """The default K of a run with n_evals evaluations (FINAL_RULE). The paper averages its final 10 of 200
+    evaluations: the end of a run whose curve has settled. A short run's curve has not: TD3+BC may peak early
+    and fall while TD3BC++ is still rising, so averaging most of such a curve ranks the two by their early
+    evaluations instead of where each ended. A fifth keeps the score to the run's end at any length; at the
+    paper's length it is the paper's 10."""
+    return min(FINAL_MAX, max(1, n_evals // 5))
+
+
+def make_cell(runs, k=None):
+    """k: final evaluations per seed; None: each run's own final_k."""
+    cell, values = Cell(runs), []
+    for r in runs:
+        scores = r.series(SCORE)[1]
+        values += scores[-(k or final_k(len(scores))):]
     if values:
         cell.mean, cell.std = mean_std(values)
         steps, mean, _, _ = curve(runs, SCORE)
@@ -521,9 +540,10 @@ def speeds(folders):
     return {s: (len(v), sorted(v)[len(v) // 2]) for s, v in by.items()}
 
 
-def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_scores=None, hist_rows=None,
+def build_report(folders, final_evals=None, md_path=None, plot_dir=None, expert_scores=None, hist_rows=None,
                  plots=True, preamble=None, command=None, read_datasets=True, long_folders=()):
-    """Write the markdown report (and the figures); returns (text, [png paths], notes). preamble: the page's
+    """Write the markdown report (and the figures); returns (text, [png paths], notes). final_evals: K, or None
+    for each run's final_k. preamble: the page's
     own text; a line `<!-- report -->` in it marks where the report goes (default: after it). long_folders:
     runs that appear only in the "past 150k" section (with the folders' own runs beyond 150k)."""
     folders = [folders] if isinstance(folders, (str, os.PathLike)) else list(folders)
@@ -548,23 +568,36 @@ def build_report(folders, final_evals=10, md_path=None, plot_dir=None, expert_sc
                       if any(r.variant == s for r in mine)}
         experts[row] = expert_reference(row[0], mine, expert_scores or {}, read_datasets)
     names = " ".join(R.cmd_path(f) for f, _ in folders)
-    command = command or f"python benchmarks/report.py {names} --final-evals {final_evals}"
+    command = command or f"python benchmarks/report.py {names}" + (f" --final-evals {final_evals}" if final_evals else "")
+    reached = {row: max(r.updates for c in cells[row].values() for r in c.runs) for row in rows}
+    short = [(t, s) for t, s in rows if reached[(t, s)] < PAPER_ROWS_FROM and any((t, s, v) in PAPER for v in variants)]
 
     def paper_row(t, s):
         got = [PAPER.get((t, s, v), DASH) for v in variants]
-        return [[t, f"{s}, paper", *got, ""]] if any(x != DASH for x in got) else []
+        return [[t, f"{s}, paper", *got, ""]] if any(x != DASH for x in got) and (t, s) not in short else []
 
     def expert_text(row):
         e = experts[row]
         return DASH if e["score"] is None else f"{e['score']:.1f}" + (f" / {e['dataset'][0]:.1f}" if e["dataset"] and e["dataset"][1] != e["label"] else "")
 
     long_note = f" (and {len(extra)} for the past-{fmt_steps(LONG_AFTER)} section only)" if extra else ""
+    if final_evals:
+        final_text = f"the final K = {final_evals} evaluations of every seed (all of them where a run has fewer)"
+    else:
+        ks = sorted({final_k(len(r.series(SCORE)[1])) for c in cells.values() for x in c.values() for r in x.runs
+                     if r.series(SCORE)[1]}) or [1]
+        final_text = (f"the final K evaluations of every seed, {FINAL_RULE}; here K = {ks[0]}"
+                      + (f"–{ks[-1]}" if len(ks) > 1 else ""))
+    paper_text = (f"Rows \"paper\": the paper's Table 1 (D4RL data, 1M updates, 5 seeds; no +GP/+CR columns there), "
+                  f"for settings whose longest run reached {fmt_steps(PAPER_ROWS_FROM)} updates (a tenth of the paper's): "
+                  f"a shorter run has not had the time to collapse or recover that the paper's runs had"
+                  + ("; left out here: " + ", ".join(f"{t} {s} ({fmt_steps(reached[(t, s)])} updates)" for t, s in short)
+                     if short else "") + ".")
     md = [f"Written by `{command}` from {len(runs)} run folders in {len(folders)} folder(s){long_note}.", "",
           "## Table 1: normalised score", "",
-          f"D4RL normalised score 100·(R − min)/(max − min), mean ± std over the final K = {final_evals} evaluations "
-          "of every seed (all of them where a run has fewer), pooled over the seeds (population std). Rows \"paper\": "
-          "the paper's Table 1 (D4RL data, 1M updates, 5 seeds; no +GP/+CR columns there). Expert: the score the "
-          "verdicts compare with / the dataset's own expert episodes where that differs.", "",
+          f"D4RL normalised score 100·(R − min)/(max − min), mean ± std over {final_text}, pooled over the seeds "
+          f"(population std). {paper_text} Expert: the score the verdicts compare with / the dataset's own expert "
+          "episodes where that differs.", "",
           table(["Task", "Setting", *(R.VARIANTS[v].name for v in variants), "Expert"],
                 [r for t, s in rows for r in [[t, s, *(fmt_score(cells[(t, s)].get(v)) for v in variants),
                                                expert_text((t, s))], *paper_row(t, s)]]), "",
@@ -702,7 +735,9 @@ def main(argv=None):
                    help="copy the study's small files (no checkpoints, logs, datasets) into DIR and write no report")
     p.add_argument("--long", action="append", default=[], metavar="DIR",
                    help="folder of runs beyond 150k updates for the past-150k section only (not pooled in Table 1)")
-    p.add_argument("--final-evals", type=int, default=10, help="K: final evaluations per seed in the score")
+    p.add_argument("--final-evals", type=int, default=None,
+                   help=f"K: final evaluations per seed in the score (default: {FINAL_RULE}; a short run is scored "
+                        f"by its end, not by its whole curve)")
     p.add_argument("--md", type=str, default=None, help="markdown output (default FOLDER/report.md)")
     p.add_argument("--plots", type=str, default=None, help="folder for the PNGs (default FOLDER/plots)")
     p.add_argument("--no-plots", action="store_true", help="write the tables only")
@@ -717,7 +752,7 @@ def main(argv=None):
     p.add_argument("--hist-setting", action="append", default=[], metavar="TASK:SETTING",
                    help="setting of a Q histogram (Fig. 6), repeatable (default: the largest random share with both runs)")
     args = p.parse_args(argv)
-    if args.final_evals < 1:
+    if args.final_evals is not None and args.final_evals < 1:
         raise R.UsageError(f"--final-evals must be >= 1, got {args.final_evals}")
     for folder in args.folder + args.long:
         if not os.path.isdir(folder):

@@ -297,12 +297,12 @@ def test_report_of_the_tiny_study(tiny_study):
     rep = run_cli("report.py", str(out), "--no-plots")
     assert rep.returncode == 0, rep.stderr
     md = (out / "report.md").read_text()
-    # by hand: mean and population std of the two evaluations' normalised scores (K = 10 > 2)
+    # by hand: the default K of a run with 2 evaluations is 1 (a fifth, at least 1): the final evaluation
     cells = []
     for name in ("td3bc__hopper-ER5__s0", "td3bc_pp__hopper-ER5__s0"):
         s = [r["eval/normalized_score"] for r in RR.read_progress(str(out / "runs" / name / "progress.csv"))]
-        m = (s[0] + s[1]) / 2
-        cells.append(f"{m:.1f} ± {abs(s[0] - s[1]) / 2:.1f}")
+        assert len(s) == 2
+        cells.append(f"{s[1]:.1f} ± 0.0")
     assert f"| hopper | ER5 | {cells[0]} | {cells[1]} |" in md
     assert "| Task | Setting | TD3+BC | TD3BC++ |" in md
     assert "| TD3+BC | 1 |" in md and "| TD3BC++ | 1 |" in md  # measured speed, from study.json
@@ -400,7 +400,7 @@ def test_report_over_several_studies(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     write_run(a, "td3bc__walker2d-ER5__s0", [20, 80, 10, 20, 30])
     write_run(b, "td3bc__walker2d-ER5__s1", [40, 50, 20])
-    write_run(b, "td3bc_pp__walker2d-ER7__s0", [60, 70])
+    write_run(b, "td3bc_pp__walker2d-ER7__s0", [60, 70], step=50_000)  # 100k updates: the paper's row is shown
     md, _, _ = RR.build_report([str(a), str(b)], final_evals=3, plots=False, md_path=str(tmp_path / "r.md"))
     pooled = [10, 20, 30, 40, 50, 20]  # the final 3 of each seed, from both studies
     mean = sum(pooled) / 6
@@ -409,6 +409,7 @@ def test_report_over_several_studies(tmp_path):
     assert t1[("walker2d", "ER5")] == [f"{mean:.1f} ± {std:.1f}", "—", "—"]  # the last column: the expert
     assert t1[("walker2d", "ER7")] == ["—", "65.0 ± 5.0", "—"]
     assert t1[("walker2d", "ER7, paper")] == ["19.6 ± 23.0", "100.2 ± 9.0", ""]  # the paper's Table 1
+    assert ("walker2d", "ER5, paper") not in t1  # 5k updates: far shorter than the paper's 1M
     assert section_rows(md, "Runs found")[("walker2d", "ER5")][0] == "2 · 3k–5k"  # seed 1 has 3 evaluations
     write_run(tmp_path / "c", "td3bc__walker2d-ER5__s0", [1, 2])
     with pytest.raises(RP.UsageError, match="is in both"):
@@ -476,8 +477,9 @@ def test_report_table_by_hand(hand_study):
     # TD3BC++ ER5, one seed: {90, 95, 100} -> 95, sqrt(50/3) = 4.08; TD3+BC ER7 has 2 < 3 evals: {10, 12} -> 11, 1
     assert t1[("walker2d", "ER5")] == ["20.0 ± 8.2", "95.0 ± 4.1", "—", "100.0"]
     assert t1[("walker2d", "ER7")] == ["11.0 ± 1.0", "—", "—", "100.0"]
-    assert t1[("walker2d", "ER5, paper")] == ["8.6 ± 16.3", "104.4 ± 5.2", "5.2 ± 5.5", ""]
-    assert list(t1) == [("walker2d", "ER5"), ("walker2d", "ER5, paper"), ("walker2d", "ER7"), ("walker2d", "ER7, paper")]
+    # runs of 5k and 2k updates: no row of the paper's 1M-update Table 1, and the page says why
+    assert list(t1) == [("walker2d", "ER5"), ("walker2d", "ER7")]
+    assert "left out here: walker2d ER5 (5k updates), walker2d ER7 (2k updates)." in md
     # peak of the seed mean: TD3+BC ER5 (25, 75, 20, 15, 25) -> 75 at update 2000
     assert section_rows(md, "Peak score")[("walker2d", "ER5")] == ["75.0 @ 2k", "100.0 @ 5k", "—"]
     assert section_rows(md, "Runs found")[("walker2d", "ER5")] == ["2 · 5k", "1 · 5k (1 unfinished)",
@@ -492,10 +494,11 @@ def test_report_table_by_hand(hand_study):
     assert "peak 12.0 at update 2k: no collapse (the peak is among the last two evaluations" in verdict7
     assert "TD3BC++: no evaluations" in verdict7
     assert any("scratch" in n for n in notes)
-    # default K = 10: all five evaluations of both seeds, sum 320 -> 32.0, population std sqrt(516) = 22.7
-    md10, _, _ = RR.build_report(str(hand_study), plots=False)
-    assert section_rows(md10, "Table 1")[("walker2d", "ER5")][0] == "32.0 ± 22.7"
-    assert "expert score unknown" in md10  # nothing to take it from: said, not invented
+    # default K: a fifth of each run's 5 evaluations, at least 1 -> the last one: {30, 20} -> 25.0 ± 5.0
+    # (not the whole curves: K = 10 gave 32.0 ± 22.7)
+    md_auto, _, _ = RR.build_report(str(hand_study), plots=False)
+    assert section_rows(md_auto, "Table 1")[("walker2d", "ER5")][0] == "25.0 ± 5.0"
+    assert "expert score unknown" in md_auto  # nothing to take it from: said, not invented
 
 
 def test_report_without_matplotlib(hand_study, monkeypatch):
@@ -711,7 +714,7 @@ def test_report_reads_plain_run_folders(tmp_path):
         # the string column eval/episode_returns (space-separated returns) is read as no number
         (run / "progress.csv").write_text("step,eval/normalized_score,eval/episode_returns\n"
                                           + "".join(f"{1000 * (j + 1)},{v},{v} {v}\n" for j, v in enumerate(scores)))
-    res = run_cli("report.py", str(runs), "--no-plots", "--md", str(tmp_path / "r.md"))
+    res = run_cli("report.py", str(runs), "--no-plots", "--md", str(tmp_path / "r.md"), "--final-evals", "3")
     assert res.returncode == 0, res.stderr
     t1 = section_rows((tmp_path / "r.md").read_text(), "Table 1")
     vals = [20, 80, 10, 40, 60, 20]
@@ -719,7 +722,8 @@ def test_report_reads_plain_run_folders(tmp_path):
     std = (sum((v - mean) ** 2 for v in vals) / 6) ** 0.5
     assert t1[("walker2d", "ER5")][:2] == [f"{mean:.1f} ± {std:.1f}", "78.3 ± 20.1"]  # {50, 90, 95}: population std 20.1
     assert "ignored run folder" in res.stderr and "'%BC' is no Table 1 variant" in res.stderr
-    one = run_cli("report.py", str(runs / "expert-random-50__run1"), "--no-plots", "--md", str(tmp_path / "one.md"))
+    one = run_cli("report.py", str(runs / "expert-random-50__run1"), "--no-plots", "--md", str(tmp_path / "one.md"),
+                  "--final-evals", "3")
     assert one.returncode == 0 and "| walker2d | ER5 | 78.3 ± 20.1 |" in (tmp_path / "one.md").read_text()
 
 
@@ -740,6 +744,120 @@ def test_a_rising_curve_is_no_collapse(tmp_path):
     assert "last two evaluations 20.0, 40.0, not both below 50 % of the peak → no collapse" in lines["walker2d ER7"]
     assert "collapse**" not in lines["walker2d ER3"]
     assert RR.COLLAPSE_RULE in md
+
+
+def test_default_final_evals_are_a_fifth_of_the_run():
+    # K = a fifth of a run's evaluations, at least 1 and at most 10: the paper's K = 10 at its 200 evaluations
+    assert [RR.final_k(n) for n in (1, 2, 5, 9, 10, 14, 15, 30, 49, 50, 200)] == [1, 1, 1, 1, 2, 2, 3, 6, 9, 10, 10]
+
+
+def test_a_short_run_is_scored_by_its_end_not_its_whole_curve(tmp_path):
+    """Two 5k-update runs of 5 evaluations: TD3+BC peaks early and falls, TD3BC++ is still rising. Whole
+    curves (K = 10 > 5) put TD3BC++ (21.6) below TD3+BC (24.0); the default K (1 of 5) scores their ends."""
+    study = tmp_path / "s"
+    write_run(study, "td3bc__walker2d-ER3__s0", [30, 50, 25, 10, 5])
+    write_run(study, "td3bc_pp__walker2d-ER3__s0", [-1, 2, 10, 40, 57])
+    res = run_cli("report.py", str(study), "--no-plots", "--md", str(tmp_path / "r.md"))
+    assert res.returncode == 0, res.stderr
+    md = (tmp_path / "r.md").read_text()
+    assert section_rows(md, "Table 1")[("walker2d", "ER3")][:2] == ["5.0 ± 0.0", "57.0 ± 0.0"]
+    assert "52.0 points **above** TD3+BC" in md
+    assert f"{RR.FINAL_RULE}; here K = 1," in md
+    assert f"Written by `python benchmarks/report.py {study} --no-plots --md" in md  # no --final-evals added
+    whole, _, _ = RR.build_report(str(study), final_evals=10, plots=False, md_path=str(tmp_path / "k10.md"))
+    assert section_rows(whole, "Table 1")[("walker2d", "ER3")][:2] == ["24.0 ± 15.9", "21.6 ± 22.9"]
+    # each seed its own K: 10 evaluations -> the last 2 (40, 60), 5 -> the last 1 (80); pooled 60.0 ± 16.3
+    write_run(study, "td3bc__walker2d-ER5__s0", [0] * 8 + [40, 60])
+    write_run(study, "td3bc__walker2d-ER5__s1", [1, 2, 3, 4, 80])
+    md, _, _ = RR.build_report(str(study), plots=False, md_path=str(tmp_path / "r2.md"))
+    assert section_rows(md, "Table 1")[("walker2d", "ER5")][0] == "60.0 ± 16.3"
+    assert "here K = 1–2," in md
+
+
+def test_paper_rows_only_for_settings_run_near_the_papers_length(tmp_path):
+    # the paper's Table 1 is after 1M updates: its row is shown where a setting's longest run reached 100k
+    study = tmp_path / "s"
+    write_run(study, "td3bc__walker2d-ER3__s0", [1, 2, 3, 4, 5], step=19_800)  # 99k
+    write_run(study, "td3bc__walker2d-ER5__s0", [1, 2, 3, 4, 5], step=20_000)  # 100k
+    write_run(study, "td3bc__walker2d-ER7__s0", [1, 2], step=1000)  # 2k, but its other seed reached 150k
+    write_run(study, "td3bc__walker2d-ER7__s1", [1, 2, 3], step=50_000)
+    md, _, _ = RR.build_report(str(study), plots=False, md_path=str(tmp_path / "r.md"))
+    t1 = section_rows(md, "Table 1")
+    assert list(t1) == [("walker2d", "ER3"), ("walker2d", "ER5"), ("walker2d", "ER5, paper"), ("walker2d", "ER7"),
+                        ("walker2d", "ER7, paper")]
+    assert t1[("walker2d", "ER5, paper")] == ["8.6 ± 16.3", ""]
+    assert "left out here: walker2d ER3 (99k updates)." in md
+
+
+def figure_texts(monkeypatch):
+    """{png name: (every title, label, legend and figure text, number of shaded bands)} of the figures saved."""
+    import matplotlib.figure
+    seen, save = {}, matplotlib.figure.Figure.savefig
+
+    def record(fig, path, *a, **k):
+        words = [t.get_text() for t in fig.texts] + [fig._suptitle.get_text() if fig._suptitle else ""]
+        for ax in fig.axes:
+            words += [ax.get_title(), ax.get_ylabel(), *(t.get_text() for t in ax.texts)]
+            if ax.get_legend():
+                words += [t.get_text() for t in ax.get_legend().get_texts()]
+        seen[os.path.basename(str(path))] = (" | ".join(words), sum(len(ax.collections) for ax in fig.axes))
+        return save(fig, path, *a, **k)
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", record)
+    return seen
+
+
+def test_one_seed_is_drawn_as_one_seed(tmp_path, monkeypatch):
+    """One seed: no min–max band and no "min–max" or "mean over seeds" in titles, legends and captions;
+    two seeds: the band and its words."""
+    pytest.importorskip("matplotlib")
+    seen = figure_texts(monkeypatch)
+    study = tmp_path / "one"
+    write_run(study, "td3bc__walker2d-ER5__s0", [20, 80, 10, 20, 30], q=True)
+    write_run(study, "td3bc_pp__walker2d-ER5__s0", [20, 60, 90, 95, 100], q=True)
+    md, _, _ = RR.build_report(str(study), md_path=str(tmp_path / "one.md"), plot_dir=str(tmp_path / "p1"))
+    assert set(seen) == {"curves_walker2d-ER5.png", "gradnorm_walker2d-ER5.png", "divergence_walker2d-ER5.png",
+                         "qhist_walker2d-ER5.png"}
+    for name, (words, bands) in seen.items():
+        assert bands == 0 and "min–max" not in words and "mean over seeds" not in words, (name, words)
+    assert "walker2d ER5: one seed each" in seen["curves_walker2d-ER5.png"][0]
+    assert "TD3+BC (1 seed)" in seen["curves_walker2d-ER5.png"][0]
+    assert "min–max" not in md and "mean over seeds" not in md and "normalised score per evaluation; one seed each" in md
+    seen.clear()
+    write_run(study, "td3bc__walker2d-ER5__s1", [30, 70, 30, 10, 20], q=True)
+    md, _, _ = RR.build_report(str(study), md_path=str(tmp_path / "two.md"), plot_dir=str(tmp_path / "p2"))
+    words, bands = seen["curves_walker2d-ER5.png"]
+    assert bands == 1 and "mean over seeds, min–max shaded" in words  # TD3+BC's two seeds; TD3BC++ has one
+    assert "band: min–max over seeds (none for one seed)" in md
+    words, bands = seen["qhist_walker2d-ER5.png"]
+    assert bands == 2 and "mean Q (2 seeds, min–max shaded)" in words and "mean Q (1 seed)" in words
+
+
+def test_past_150k_figure_has_no_band_for_one_seed(tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    seen = figure_texts(monkeypatch)
+    write_long_run(tmp_path / "long", "s0", [(10_000 * (i + 1), 90.0, 1, 1, 1, 1, 1, 1, 1, (3600.0,)) for i in range(16)])
+    RR.build_report(str(tmp_path / "long"), md_path=str(tmp_path / "r.md"), plot_dir=str(tmp_path / "p"))
+    words, bands = seen["curves_past_150k.png"]
+    assert bands == 0 and "min–max" not in words and "TD3BC++ (1 seed)" in words and ": mean" not in words
+
+
+def test_divergence_figure_says_cr_diverges_on_non_expert_states_by_design(tmp_path, monkeypatch):
+    # Fig. 4: TD3BC++'s larger divergence on non-expert states is CR relaxing the BC term there, not a fault
+    pytest.importorskip("matplotlib")
+    seen = figure_texts(monkeypatch)
+    study = tmp_path / "s"
+    write_run(study, "td3bc__walker2d-ER5__s0", [20, 80, 10])
+    write_run(study, "td3bc_pp__walker2d-ER5__s0", [20, 60, 90])
+    md, _, _ = RR.build_report(str(study), md_path=str(tmp_path / "r.md"), plot_dir=str(tmp_path / "p"))
+    note = "TD3BC++ diverging more on non-expert states than TD3+BC is CR's intended effect"
+    assert note in seen["divergence_walker2d-ER5.png"][0]  # on the figure itself
+    caption = md.split("![Divergence on expert vs non-expert states", 1)[1].split("\n\n", 2)[1]
+    assert note in caption
+    assert note not in seen["gradnorm_walker2d-ER5.png"][0]
+    seen.clear()
+    write_run(tmp_path / "base", "td3bc__walker2d-ER5__s0", [20, 80, 10])  # no CR variant: no such note
+    RR.build_report(str(tmp_path / "base"), md_path=str(tmp_path / "b.md"), plot_dir=str(tmp_path / "pb"))
+    assert "intended effect" not in seen["divergence_walker2d-ER5.png"][0]
 
 
 def test_plot_labels(tmp_path):
@@ -859,8 +977,8 @@ def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
     write_long_run(long, "s1", [(10_000 * (i + 1), 90.0, 1, 1, 1, 1, 1, 1, 1,
                                  (3600.0,) if i < 15 else (3600.0, 2399.0, 2401.0)) for i in range(16)])
     md, pngs, _ = RR.build_report(str(study), plots=False, long_folders=[str(long)])
-    # Table 1 holds the study's run only: its score is the mean of its 3 evaluations, 87.0
-    assert section_rows(md, "Table 1: normalised score")[("walker2d", "ER7")][0].startswith("87.0 ± ")
+    # Table 1 holds the study's run only: its score is the last of its 3 evaluations (default K = 1), 91.0
+    assert section_rows(md, "Table 1: normalised score")[("walker2d", "ER7")][0] == "91.0 ± 0.0"
     part = md.split("## Past 150k updates", 1)[1].split("\n## ", 1)[0]
     table = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")[1:]]
              for ln in part.split("### At the fall", 1)[0].splitlines() if ln.startswith("| TD3BC++")}
