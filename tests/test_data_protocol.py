@@ -26,7 +26,8 @@ import td3bc_pp as T  # noqa: E402
 TRAINERS = pytest.mark.parametrize("module", [T, B], ids=["td3bc_pp", "bear_pp"])
 SEED, REF = 3, (10.0, 1010.0)  # the dataset's own reference scores, unlike any D4RL task's
 FLAGS = ["--batch-size", "64", "--total-updates", "8", "--eval-every", "4", "--eval-episodes", "2", "--diag-size",
-         "50", "--seed", str(SEED), "--save-every", "8", "--gp-repeats", "2", "--lr-actor", "1e-3", "--lr-critic", "2e-3"]
+         "50", "--seed", str(SEED), "--save-every", "8", "--gp-repeats", "2", "--lr-actor", "1e-3",
+         "--lr-critic", "2e-3"]
 OWN_FLAGS = {T: [], B: ["--eval-samples", "4", "--warmup-steps", "4", "--lr-vae", "5e-4", "--lr-alpha", "4e-3"]}
 # D4RL's reference scores (d4rl/infos.py REF_MIN_SCORE / REF_MAX_SCORE of the tasks' v0 datasets)
 D4RL_REFS = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3),
@@ -143,7 +144,9 @@ def rows_in(actions, index):
 
 # ---------------------------------------------------------------- terminals and timeouts
 def test_d4rl_rule_keeps_terminal_rows_and_drops_time_limit_rows(dataset):
-    """make_contaminated.py's D4RL rule (qlearning_dataset): a terminal row stays a transition marked
+    """Pins D4RL's rule in make_contaminated.py: terminal rows stay, time-limit rows go (else targets cross episodes).
+
+    make_contaminated.py's D4RL rule (qlearning_dataset): a terminal row stays a transition marked
     terminal (its next state is real); a time-limit row is dropped (its next row is another episode's
     reset) and the row before it is marked a timeout, as is the cut where the two sources meet."""
     a, raw = dataset["arrays"], dataset["raw"]
@@ -157,13 +160,15 @@ def test_d4rl_rule_keeps_terminal_rows_and_drops_time_limit_rows(dataset):
         assert not r["timeouts"][src].any()  # time-limit rows are no transitions
         timeout_rows = np.flatnonzero(r["timeouts"]) - 1  # the last real step of each timed-out episode
         kept = timeout_rows[timeout_rows <= src[-1]]
-        assert set(kept) <= set(src[a["timeouts"][rows]]) and a["timeouts"][rows][-1]  # and the cut at the end
+        assert set(kept) <= set(src[a["timeouts"][rows]]) and a["timeouts"][rows][-1]  # and the cut at its end
     assert a["terminals"].sum() == 2 and not (a["terminals"] & a["timeouts"]).any()
 
 
 @TRAINERS
 def test_terminals_stop_bootstrapping_and_timeouts_do_not(module, dataset, runs):
-    """Every trained transition reaches the target as (s, a, r, s', 1 - terminal): a terminal has
+    """Pins not_done = 1 - terminal in both trainers: a timeout bootstraps, else a time limit reads as a death.
+
+    Every trained transition reaches the target as (s, a, r, s', 1 - terminal): a terminal has
     not_done 0, a timeout (time limit, or a cut between sources) has not_done 1 and bootstraps from its
     real next state; rewards unscaled, s and s' normalised alike (TD3+BC's not_done = 1 - terminals)."""
     a, seen = dataset["arrays"], runs[module]
@@ -182,7 +187,9 @@ def test_terminals_stop_bootstrapping_and_timeouts_do_not(module, dataset, runs)
 # ---------------------------------------------------------------- which transitions train
 @TRAINERS
 def test_held_out_transitions_never_train_and_are_the_diagnostics(module, dataset, runs):
-    """The diag/ metrics use held-out transitions, min(--diag-size, a tenth) of each class, drawn from
+    """Pins the hold-out: diag/ transitions never train, else the diagnostics measure training data.
+
+    The diag/ metrics use held-out transitions, min(--diag-size, a tenth) of each class, drawn from
     that class; no batch ever holds one; every other transition is in the training set."""
     a, seen = dataset["arrays"], runs[module]
     index = row_of(a)
@@ -202,7 +209,9 @@ def test_held_out_transitions_never_train_and_are_the_diagnostics(module, datase
 
 
 def test_state_normalisation_uses_the_training_transitions_only(dataset, runs):
-    """TD3+BC's normalisation statistics (mean, population std + 1e-3) come from the training set,
+    """Pins TD3+BC's state statistics to the training transitions, the ones the networks see.
+
+    TD3+BC's normalisation statistics (mean, population std + 1e-3) come from the training set,
     after the hold-out, not from the whole file."""
     seen = runs[T]
     obs = seen["split"][0]["observations"]
@@ -212,7 +221,9 @@ def test_state_normalisation_uses_the_training_transitions_only(dataset, runs):
 
 
 def test_top_percent_trains_on_the_highest_reward_transitions(dataset):
-    """%BC / %TD3+BC (paper Sec. 6.1): after the hold-out, the round(X %) transitions of highest
+    """Pins %BC's selection (paper Sec. 6.1): the round(X %) highest-reward transitions, no others.
+
+    %BC / %TD3+BC (paper Sec. 6.1): after the hold-out, the round(X %) transitions of highest
     immediate reward, and only those, are trained on."""
     a = dataset["arrays"]
     seen = watched_run(T, dataset, "top", ["--top-percent", "33", "--alpha", "0", "--gp-lambda", "0", "--no-cr"])
@@ -230,7 +241,9 @@ def test_top_percent_trains_on_the_highest_reward_transitions(dataset):
 # ---------------------------------------------------------------- the networks at update 0
 @TRAINERS
 def test_networks_at_update_0(module, runs):
-    """Before update 1: the networks are the ones the script builds right after torch.manual_seed(seed)
+    """Pins the networks at update 0 (seeded, targets = online, one Adam each), else a seed names another run.
+
+    Before update 1: the networks are the ones the script builds right after torch.manual_seed(seed)
     (so a seed fixes them), each target network equals its online network, each Adam has its own
     flag's learning rate, its own network's parameters and no state yet; BEAR's log alpha is 0."""
     seen = runs[module]
@@ -259,14 +272,18 @@ def test_networks_at_update_0(module, runs):
 # ---------------------------------------------------------------- evaluation
 @TRAINERS
 def test_evaluation_episode_i_starts_from_env_seed_seed_plus_100_plus_i(module, runs):
-    """Every evaluation plays --eval-episodes episodes from env seeds seed + 100 + i (TD3+BC seeds its
+    """Pins the evaluation's env seeds, seed + 100 + i every time, so evaluations differ only by the policy.
+
+    Every evaluation plays --eval-episodes episodes from env seeds seed + 100 + i (TD3+BC seeds its
     evaluation env with seed + 100), the same at every evaluation; nothing else resets the env."""
     assert runs[module]["resets"] == [SEED + 100, SEED + 101] * 2
 
 
 @TRAINERS
 def test_evaluating_leaves_the_training_unchanged(module, dataset, runs):
-    """Evaluation and diagnostics draw no random numbers from the training's stream (BEAR samples its
+    """Pins that evaluating draws nothing from the training's RNG, so --eval-every cannot change a run.
+
+    Evaluation and diagnostics draw no random numbers from the training's stream (BEAR samples its
     evaluation actions from a generator seeded per episode): a run that evaluates half as often ends
     with the same networks."""
     seen = runs[module]
@@ -282,7 +299,9 @@ def test_evaluating_leaves_the_training_unchanged(module, dataset, runs):
 
 
 def test_td3bc_evaluation_replays_from_policy_file(runs):
-    """The last evaluation is the final actor (policy.pt) acting deterministically on normalised
+    """Pins the evaluation to policy.pt acting deterministically, so anyone can replay a logged return.
+
+    The last evaluation is the final actor (policy.pt) acting deterministically on normalised
     states in Hopper-v5 from env seeds seed + 100 + i; its returns are the sums of the rewards, their
     mean and population std are eval/return and eval/return_std."""
     seen = runs[T]
@@ -307,7 +326,9 @@ def test_td3bc_evaluation_replays_from_policy_file(runs):
 
 @TRAINERS
 def test_normalised_score_uses_the_datasets_reference_scores(module, runs):
-    """eval/normalized_score = 100 (R - min) / (max - min) of the mean return R, with the reference
+    """Pins the normalised score, 100 (R - min) / (max - min) with the dataset's own reference scores.
+
+    eval/normalized_score = 100 (R - min) / (max - min) of the mean return R, with the reference
     scores the dataset's metadata gives (here 10 and 1010, no D4RL task's); R is the mean of the
     episode returns and eval/return_std their population std."""
     for row in runs[module]["rows"]:
@@ -319,7 +340,9 @@ def test_normalised_score_uses_the_datasets_reference_scores(module, runs):
 
 
 def test_d4rl_reference_scores_agree_with_d4rl():
-    """The three copies of D4RL's reference scores (make_contaminated.py writes them into datasets; the
+    """Pins the three copies of D4RL's reference scores to D4RL's, so scores compare with the paper's.
+
+    The three copies of D4RL's reference scores (make_contaminated.py writes them into datasets; the
     trainers score an --env-id other than the dataset's with theirs) are D4RL's."""
     assert {t: (task.ref_min, task.ref_max) for t, task in MC.TASKS.items()} == D4RL_REFS
     assert T.D4RL_REF_SCORES == D4RL_REFS and B.D4RL_REF_SCORES == D4RL_REFS

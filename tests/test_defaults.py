@@ -87,7 +87,7 @@ def recorded(tmp_path_factory):
 
 @pytest.mark.parametrize("module", [T, B], ids=["td3bc_pp", "bear_pp"])
 def test_every_flag_has_one_row_with_a_source(module):
-    """The table lists each flag of the parser once, each with a source, and no flag the parser lacks."""
+    """Pins one row with a source per flag, so no flag's default goes undocumented."""
     table_flags, parser_flags = documented(module), vars(module.parse_args([]))
     assert set(table_flags) == set(parser_flags), (sorted(set(table_flags) ^ set(parser_flags)))
     assert all(source for _, source in table_flags.values())
@@ -95,7 +95,9 @@ def test_every_flag_has_one_row_with_a_source(module):
 
 @pytest.mark.parametrize("module", [T, B], ids=["td3bc_pp", "bear_pp"])
 def test_defaults_equal_the_table(module, recorded):
-    """What a run records when given no flag (the preset, alpha / kernel / sigma / lambda_GP and
+    """Pins every default a run records to its table's, so a default cannot drift unseen.
+
+    What a run records when given no flag (the preset, alpha / kernel / sigma / lambda_GP and
     --total-updates resolved) is the table's default; — means the parser leaves the flag unset."""
     parser, config = vars(module.parse_args([])), recorded[module]
     given = {"dataset", "runs_dir"}  # the two flags the recorded run was started with
@@ -116,7 +118,7 @@ def preset_table(doc):
 
 
 def test_td3bc_preset_paper_is_table_6():
-    """--preset paper's alpha and lambda_GP by task are paper Table 6 as docs/td3bc_pp.md gives it."""
+    """Pins --preset paper's alpha and lambda_GP to paper Table 6 (docs/td3bc_pp.md)."""
     tasks, rows = preset_table(DOCS[T])
     assert set(tasks) == set(T.PAPER_PRESETS)
     for i, task in enumerate(tasks):
@@ -124,7 +126,7 @@ def test_td3bc_preset_paper_is_table_6():
 
 
 def test_bear_preset_paper_is_the_documented_table():
-    """--preset paper's kernel, sigma and lambda_GP by task are docs/bear.md's table."""
+    """Pins --preset paper's kernel, sigma and lambda_GP to docs/bear.md's table and its sources."""
     tasks, rows = preset_table(DOCS[B])
     assert set(tasks) == set(B.PAPER_PRESETS)
     for i, task in enumerate(tasks):

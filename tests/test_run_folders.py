@@ -103,7 +103,9 @@ CONFIG_DAMAGE = {
 
 @TRAINERS
 def test_damaged_config_json_is_refused_and_nothing_changes(module, finished, tmp_path):
-    """--resume reads config.json as the run's flags: a file that is not a JSON object with the keys
+    """Pins --resume refusing a damaged config.json in one line, nothing written, not a traceback.
+
+    --resume reads config.json as the run's flags: a file that is not a JSON object with the keys
     every run writes and a valid value for each flag is refused in one line, before anything is
     written (also with --total-updates, which would record itself in config.json)."""
     d = copy_run(finished[module][10], tmp_path)
@@ -130,7 +132,9 @@ def torch_file(path, obj):
 
 @TRAINERS
 def test_damaged_checkpoint_is_refused_and_nothing_changes(module, finished, tmp_path):
-    """A checkpoint.pt that is no checkpoint, lacks keys or holds broken logs, or one past the
+    """Pins --resume refusing a damaged or too-long checkpoint.pt in one line, config.json untouched.
+
+    A checkpoint.pt that is no checkpoint, lacks keys or holds broken logs, or one past the
     --total-updates asked for, is refused in one line; config.json keeps its length."""
     d = copy_run(finished[module][10], tmp_path)
     path = os.path.join(d, "checkpoint.pt")
@@ -154,7 +158,9 @@ def test_damaged_checkpoint_is_refused_and_nothing_changes(module, finished, tmp
 
 @TRAINERS
 def test_progress_csv_must_be_the_checkpoints(module, finished, tmp_path):
-    """progress.csv on --resume: the checkpoint's rows, then rows past its update (evaluations after it,
+    """Pins --resume taking only its checkpoint's progress.csv (plus later rows): no edited log is lost.
+
+    progress.csv on --resume: the checkpoint's rows, then rows past its update (evaluations after it,
     made again) are fine; a damaged, edited or foreign file is refused in one line and left as it is."""
     d = copy_run(finished[module][10], tmp_path)
     path = os.path.join(d, "progress.csv")
@@ -188,7 +194,9 @@ def test_progress_csv_must_be_the_checkpoints(module, finished, tmp_path):
 # ---------------------------------------------------------------- a runs directory that cannot be written
 @TRAINERS
 def test_unwritable_runs_dir_is_one_line(module, data, tmp_path, monkeypatch):
-    """A --runs-dir that cannot hold a folder (under a file; or permission denied) and a run folder
+    """Pins one line and exit 2 for a runs dir or run folder that cannot be written, not an OSError.
+
+    A --runs-dir that cannot hold a folder (under a file; or permission denied) and a run folder
     that cannot be written on --resume end in one line, exit code 2, not an OSError traceback."""
     blocker = tmp_path / "a-file"
     blocker.write_text("")
@@ -228,7 +236,9 @@ def pasted(command, cwd):
 
 @TRAINERS
 def test_printed_commands_survive_a_path_with_a_space_and_a_quote(module, data, tmp_path, monkeypatch, capsys):
-    """The commands the trainers print for the user to paste are shell-quoted: Ctrl-C's 'continue
+    """Pins shell-quoted commands to paste: a run folder with a space or a quote resumes when pasted.
+
+    The commands the trainers print for the user to paste are shell-quoted: Ctrl-C's 'continue
     with: python ... --resume RUN' resumes the very run when pasted into a shell, and the message
     for an existing run folder names the same command."""
     runs = tmp_path / "my runs"
@@ -253,7 +263,9 @@ def test_printed_commands_survive_a_path_with_a_space_and_a_quote(module, data, 
 
 
 def test_make_contaminated_commands_survive_a_path_with_a_space(tmp_path, capsys):
-    """make_contaminated.py's advice for a missing bundled policy names two commands to paste; each
+    """Pins make_contaminated.py's commands to paste shell-quoted: a path with a space stays one argument.
+
+    make_contaminated.py's advice for a missing bundled policy names two commands to paste; each
     is shell-quoted, so a folder with a space stays one argument."""
     experts = tmp_path / "my experts"
     assert MC.main(["--paper", "hopper", "ER3", "--local", "--experts-dir", str(experts),
@@ -268,7 +280,9 @@ def test_make_contaminated_commands_survive_a_path_with_a_space(tmp_path, capsys
 # ---------------------------------------------------------------- a run folder a live process writes
 @TRAINERS
 def test_a_folder_a_live_process_writes_is_left_alone(module, data, tmp_path):
-    """While a run is going, a second start of the same --run-name, with or without --overwrite, and
+    """Pins the run lock: no restart, --overwrite or --resume touches a folder a live process writes.
+
+    While a run is going, a second start of the same --run-name, with or without --overwrite, and
     --resume of its folder are refused, saying which process holds it and advising neither flag; the
     run goes on untouched. Its lock (run.lock, with its pid) frees itself when the process dies."""
     runs, d = tmp_path / "runs", str(tmp_path / "runs" / "live")
@@ -304,7 +318,9 @@ def with_actions(path, src, actions):
 
 
 def test_actions_far_outside_the_box_are_refused_like_the_trainers_refuse_them(data, tmp_path, capsys):
-    """make_contaminated.py clips actions at most 1e-4 (the trainers' tolerance) outside the env's
+    """Pins make_contaminated.py's action box: within 1e-4 clipped and counted, beyond refused as the trainers do.
+
+    make_contaminated.py clips actions at most 1e-4 (the trainers' tolerance) outside the env's
     box and reports how many entries it clipped; further out it refuses the data in one line, as the
     trainers do, unless --clip-actions, which clips them all and counts them."""
     actions = np.load(data, allow_pickle=False)["actions"].copy()
