@@ -1,0 +1,158 @@
+"""The lab tools: the commands of docs/reproduce.md's "Lab tools" block, run at a tiny size (so the page's
+commands cannot rot), and benchmarks/lab.py's summary, figure and GIF checked against the runs' own files."""
+import math
+import os
+import re
+import shlex
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+import lab  # noqa: E402
+import report as RR  # noqa: E402
+
+PAGE = os.path.join(ROOT, "docs", "reproduce.md")
+# Appended to the page's commands (argparse: the last value of a flag wins): a 2,000-transition dataset and
+# 200 updates with two evaluations of one episode, small batches and held-out sets.
+TINY = {"make_contaminated.py": ["--size", "2000"],
+        "td3bc_pp.py": ["--total-updates", "200", "--eval-every", "100", "--eval-episodes", "1", "--batch-size", "64",
+                        "--diag-size", "200", "--gp-repeats", "4"]}
+SUMMARY = re.compile(r"^(?P<label>.+): final score (?P<score>-?\d+\.\d) \(mean of the last (?P<k>\d+) of (?P<n>\d+) "
+                     r"evaluations, to update (?P<step>\d+)\); max \|grad_a Q1\(pi\)\| on non-expert states "
+                     r"(?P<grad>\S+) \(update (?P<grad_step>\d+)\); final Q gap expert - non-expert actions (?P<gap>\S+)$")
+
+
+def page_commands():
+    """The lines of the bash block under "## Lab tools", as argv lists (a trailing & dropped, `wait` left out)."""
+    text = open(PAGE).read().split("## Lab tools", 1)[1]
+    block = text.split("```bash\n", 1)[1].split("```", 1)[0]
+    return [shlex.split(line.rstrip(" &")) for line in block.splitlines() if line.strip() and line.strip() != "wait"]
+
+
+def run(argv, cwd):
+    script = os.path.basename(argv[1])
+    path = os.path.join(ROOT, argv[1])
+    res = subprocess.run([sys.executable, path, *argv[2:], *TINY.get(script, [])], cwd=cwd, capture_output=True,
+                         text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert res.returncode == 0, f"{shlex.join(argv)}:\n{res.stdout}\n{res.stderr}"
+    return res
+
+
+@pytest.fixture(scope="module")
+def lab_runs(tmp_path_factory):
+    """The page's dataset and two training commands at the tiny size; (folder, the lab.py argv)."""
+    pytest.importorskip("matplotlib")
+    cwd = tmp_path_factory.mktemp("lab")
+    *train, report = page_commands()
+    assert [a[1] for a in train] == ["make_contaminated.py", "td3bc_pp.py", "td3bc_pp.py"] and report[1] == "benchmarks/lab.py"
+    for argv in train:
+        run(argv, cwd)
+    return cwd, report
+
+
+def column(run_dir, key):
+    return [r[key] for r in RR.read_progress(os.path.join(run_dir, "progress.csv")) if math.isfinite(r.get(key, math.nan))]
+
+
+def test_the_pages_lab_commands_run_and_the_summary_is_the_runs_numbers(lab_runs):
+    cwd, argv = lab_runs
+    res = run(argv, cwd)
+    out = cwd / argv[argv.index("--out") + 1]
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    lines = res.stdout.splitlines()
+    assert lines[-1] == f"wrote {argv[argv.index('--out') + 1]}"
+    got = [SUMMARY.match(ln) for ln in lines[:2]]
+    assert all(got), lines
+    assert [m["label"] for m in got] == ["TD3+BC s0", "TD3BC++ s0"]  # the first run: --gp-lambda 0 --no-cr
+    for m, run_dir in zip(got, argv[2:4]):
+        path = cwd / run_dir
+        scores, grads = column(path, "eval/normalized_score"), column(path, "diag/grad_norm_policy_nonexpert")
+        # two evaluations: K = 1 (a fifth, at least 1), so the final score is the last evaluation's
+        assert (int(m["n"]), int(m["k"]), int(m["step"])) == (2, 1, 200)
+        assert m["score"] == f"{scores[-1]:.1f}"
+        assert m["grad"] == f"{max(grads):.3g}" and int(m["grad_step"]) == 100 * (grads.index(max(grads)) + 1)
+        gap = column(path, "diag/q_expert_mean")[-1] - column(path, "diag/q_nonexpert_mean")[-1]
+        assert m["gap"] == f"{gap:.3g}"
+
+
+def test_the_lab_figure_draws_the_runs_columns(lab_runs, tmp_path, monkeypatch):
+    """Panels: the score, ||grad_a Q1|| at pi on non-expert states (log scale), and Q of expert (solid) vs
+    non-expert (dashed) actions, one colour per run; each line's data read back from the figure."""
+    import matplotlib.figure
+    drawn, save = [], matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k)))
+    cwd, argv = lab_runs
+    runs = [lab.load(str(cwd / d)) for d in argv[2:4]]
+    lab.figure(runs, str(tmp_path / "lab.png"))
+    assert os.listdir(tmp_path) == ["lab.png"]  # written under a temporary name, then renamed
+    (fig,) = drawn
+    score, grad, q = fig.axes
+    assert grad.get_yscale() == "log" and "non-expert" in grad.get_title()
+    for ax, keys in ((score, ["eval/normalized_score"]), (grad, ["diag/grad_norm_policy_nonexpert"]),
+                     (q, ["diag/q_expert_mean", "diag/q_nonexpert_mean"])):
+        want = [(d, key) for d in argv[2:4] for key in keys]
+        assert len(ax.get_lines()) == len(want)
+        for line, (d, key) in zip(ax.get_lines(), want):
+            assert list(line.get_ydata()) == column(cwd / d, key)
+            assert line.get_linestyle() == ("--" if key == "diag/q_nonexpert_mean" else "-")
+        colors = [line.get_color() for line in ax.get_lines()]
+        assert colors[0] != colors[-1]  # the two runs apart
+
+
+def test_lab_errors_are_one_line(tmp_path, lab_runs, monkeypatch, capsys):
+    cwd, argv = lab_runs
+    (tmp_path / "empty").mkdir()
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "lab.py"), str(tmp_path / "empty"),
+                          str(cwd / argv[3])], capture_output=True, text=True)
+    assert res.returncode == 2 and res.stderr.startswith("error: ") and len(res.stderr.splitlines()) == 1
+    # --gif: a run without policy.pt, and a GL backend MuJoCo does not know, each one line and no GIF
+    unfinished = tmp_path / "unfinished"
+    unfinished.mkdir()
+    for name in ("config.json", "progress.csv"):
+        (unfinished / name).write_bytes((cwd / argv[2] / name).read_bytes())
+    for runs, env, says in (([unfinished, cwd / argv[3]], {}, "has no policy.pt"),
+                            ([cwd / d for d in argv[2:4]], {"MUJOCO_GL": "no-such-backend"}, "cannot render")):
+        res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "lab.py"), *map(str, runs), "--no-figure",
+                              "--gif", str(tmp_path / "x.gif")], capture_output=True, text=True, env={**os.environ, **env})
+        assert res.returncode == 2 and says in res.stderr and len(res.stderr.splitlines()) == 1, res.stderr
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+    with pytest.raises(lab.R.UsageError, match="pip install matplotlib"):
+        lab.main([str(cwd / d) for d in argv[2:4]] + ["--out", str(tmp_path / "x.png")])
+    assert lab.main([str(cwd / d) for d in argv[2:4]] + ["--no-figure"]) == 0  # the summary needs no matplotlib
+    assert len([ln for ln in capsys.readouterr().out.splitlines() if SUMMARY.match(ln)]) == 4
+    assert not (tmp_path / "x.png").exists() and not list(tmp_path.glob("x.gif*"))
+
+
+def gl_backend():
+    """Why off-screen MuJoCo rendering does not work here (in a child process: a failed GL start may abort it),
+    or None when it does."""
+    probe = ("import os; os.environ.setdefault('MUJOCO_GL', 'egl'); import gymnasium as gym; "
+             "e = gym.make('Walker2d-v5', render_mode='rgb_array', width=16, height=16); e.reset(seed=0); "
+             "assert e.render().shape == (16, 16, 3); e.close()")
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    return None if res.returncode == 0 else (res.stderr.strip().splitlines() or ["no output"])[-1]
+
+
+def test_gif_of_both_policies_side_by_side(lab_runs, tmp_path):
+    pytest.importorskip("PIL")
+    why = gl_backend()
+    if why:
+        pytest.skip(f"no off-screen GL for MuJoCo (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}): {why}")
+    from PIL import Image
+    cwd, argv = lab_runs
+    gif = tmp_path / "lab.gif"
+    res = run([argv[0], argv[1], *argv[2:4], "--no-figure", "--gif", str(gif), "--frame-size", "48", "32",
+               "--frame-every", "2"], cwd)
+    frames = int(re.search(r"wrote .+ \((\d+) frames\)", res.stdout).group(1))
+    films = [(int(t), int(n)) for t, n in re.findall(r"rendered .+: (\d+) steps, return \S+, (\d+) frames", res.stdout)]
+    assert len(films) == 2
+    for steps, n in films:  # the reset frame, every 2nd step, and the last step
+        assert n == 1 + steps // 2 + steps % 2
+    assert frames == max(n for _, n in films)
+    with Image.open(gif) as im:
+        assert im.size == (2 * 48, 32)
+        assert 2 <= im.n_frames <= frames  # pillow merges identical consecutive frames
+    assert sorted(os.listdir(tmp_path)) == ["lab.gif"]
