@@ -310,7 +310,8 @@ def estimate(plan, jobs, ray):
     hours = seconds / 3600
     where = "spread over the Ray cluster's CPUs" if ray else f"≈ {hours / jobs:.1f} h with --jobs {jobs}"
     return (f"estimate: ≈ {hours:.1f} CPU-hours of training ({where}), at the speeds measured on {MEASURED_ON} "
-            f"(datasets not counted, ~2-3 min per 1M transitions)"), hours
+            "(datasets not counted: their policy rollouts cost the most, 54 min for 1M expert steps "
+            "on a loaded 2-core Xeon)"), hours
 
 
 # ---------------------------------------------------------------- one run (local pool or Ray task)
