@@ -110,7 +110,9 @@ def gif(runs, paths, out, frame_every, size):
     for (label, cfg, _), path in zip(runs, paths):
         header, act = MC.load_policy(os.path.join(path, "policy.pt"))
         try:
-            env = gym.make(header["env_id"], render_mode="rgb_array", width=size[0], height=size[1])
+            # the model's "track" camera follows the body (gymnasium 1.4's default free camera stays put and the
+            # walker leaves the picture); a model without one falls back to that free camera
+            env = gym.make(header["env_id"], render_mode="rgb_array", width=size[0], height=size[1], camera_name="track")
             obs, _ = env.reset(seed=int(cfg.get("seed", 0)) + 100)
             frames, ret, done, t = [env.render()], 0.0, False, 0
             while not done:

@@ -147,11 +147,14 @@ def test_gif_of_both_policies_side_by_side(lab_runs, tmp_path):
     res = run([argv[0], argv[1], *argv[2:4], "--no-figure", "--gif", str(gif), "--frame-size", "48", "32",
                "--frame-every", "2"], cwd)
     frames = int(re.search(r"wrote .+ \((\d+) frames\)", res.stdout).group(1))
-    films = [(int(t), int(n)) for t, n in re.findall(r"rendered .+: (\d+) steps, return \S+, (\d+) frames", res.stdout)]
+    films = re.findall(r"rendered .+: (\d+) steps, return (\S+), (\d+) frames", res.stdout)
     assert len(films) == 2
-    for steps, n in films:  # the reset frame, every 2nd step, and the last step
-        assert n == 1 + steps // 2 + steps % 2
-    assert frames == max(n for _, n in films)
+    for (steps, ret, n), d in zip(films, argv[2:4]):
+        assert int(n) == 1 + int(steps) // 2 + int(steps) % 2  # the reset frame, every 2nd step, and the last step
+        # the same episode as the final evaluation's first (env seed: the run's seed + 100, deterministic policy)
+        first = RR.read_progress(os.path.join(cwd, d, "progress.csv"))[-1][RR.EPISODES][0]
+        assert abs(float(ret) - first) <= 0.5, (ret, first)
+    assert frames == max(int(n) for _, _, n in films)
     with Image.open(gif) as im:
         assert im.size == (2 * 48, 32)
         assert 2 <= im.n_frames <= frames  # pillow merges identical consecutive frames
