@@ -29,10 +29,10 @@ OBS, ACT, B = 17, 6, 256
 # mode -> (script, extra flags)
 MODES = {
     "td3bc": (td3bc_pp, ["--gp-lambda", "0", "--no-cr"]),
-    "td3bc_pp": (td3bc_pp, []),
+    "td3bc_pp": (td3bc_pp, ["--no-gp-closed-form"]),
     "td3bc_pp_closed": (td3bc_pp, ["--gp-closed-form"]),
     "bear": (bear_pp, ["--gp-lambda", "0", "--no-cr"]),
-    "bear_pp": (bear_pp, []),
+    "bear_pp": (bear_pp, ["--no-gp-closed-form"]),
     "bear_pp_closed": (bear_pp, ["--gp-closed-form"]),
 }
 
