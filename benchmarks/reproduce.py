@@ -318,8 +318,10 @@ def estimate(plan, jobs, ray):
 STOPPED = (130, -signal.SIGINT, -signal.SIGTERM)  # exit codes of a trainer stopped by SIGINT/SIGTERM
 
 
-def _unblock():  # Ray workers block SIGINT; a child inherits the mask, so undo it there
+def _unblock():  # in the child: Ray workers block SIGINT and a child inherits the mask, so undo it; a
+    # runner started with `&` from a script ignores SIGINT and a child inherits that too, so undo it as well
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _spawn(argv, log):
@@ -681,13 +683,16 @@ def main(argv=None):
               + (f"  ({res['wall_s']:.0f} s, exit {res['returncode']})" if "wall_s" in res else ""), flush=True)
 
     t0 = time.time()
-    old = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops the grid as Ctrl-C does
+    # SIGTERM stops the grid as Ctrl-C does, and so does SIGINT even where the runner was started with
+    # `&` from a script (the shell then starts it with SIGINT ignored, and Python keeps it ignored)
+    old = {sig: signal.signal(sig, signal.default_int_handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         if jobs:
             print(f"running {len(jobs)} run(s) ...", flush=True)
         interrupted = bool(jobs) and (ray_pool(ray, jobs, on_done) if ray else local_pool(jobs, args.jobs, on_done))
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
         write_json(path, manifest(args, argv, scale, datasets, runs, records, previous))
     counts = {}
     for r in records.values():

@@ -622,15 +622,16 @@ def test_dry_run_prints_the_cost_estimate(tmp_path):
                                  "--out", str(tmp_path / "s")).stdout  # --jobs defaults to 1
 
 
-def start_study(args):
+def start_study(args, sigint=signal.SIG_DFL):
     # As from a terminal, where Ctrl-C reaches the program: SIGINT at its default even when pytest itself
     # was started with SIGINT ignored (`nohup pytest ... &`), which Python would pass on to the runner.
+    # sigint=SIG_IGN: as `python benchmarks/reproduce.py ... &` from a script, which starts it ignored.
     return subprocess.Popen([sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, sigint))
 
 
-def interrupt_and_check(tmp_path, backend):
+def interrupt_and_check(tmp_path, backend, sigint=signal.SIG_DFL):
     """Start a long run, wait for its first checkpoint, send SIGINT to reproduce.py: it must pass the
     signal to the trainer, wait for it, record the run as interrupted and exit 130; the next call resumes it."""
     data = write_dataset(tmp_path / "hopper.npz", n=600)
@@ -638,7 +639,7 @@ def interrupt_and_check(tmp_path, backend):
     args = ["--variants", "TD3+BC", "--seeds", "0", "--dataset-file", f"hopper:ER5={data}", "--updates", "10000000",
             "--eval-every", "5000000", "--eval-episodes", "1", "--save-every", "10",
             "--extra=--batch-size 32 --diag-size 20", "--out", str(out), *backend]
-    proc = start_study(args)
+    proc = start_study(args, sigint)
     ckpt = out / "runs" / "td3bc__hopper-ER5__s0" / "checkpoint.pt"
     wait_for(ckpt.exists, proc, "checkpoint.pt")
     proc.send_signal(signal.SIGINT)
@@ -655,6 +656,11 @@ def interrupt_and_check(tmp_path, backend):
 
 def test_ctrl_c_stops_the_children(tmp_path):
     interrupt_and_check(tmp_path, [])
+
+
+def test_sigint_stops_a_runner_started_in_the_background(tmp_path):
+    """`reproduce.py ... &` from a script starts with SIGINT ignored; `kill -INT` must still stop it as Ctrl-C does."""
+    interrupt_and_check(tmp_path, [], sigint=signal.SIG_IGN)
 
 
 def _need_ray():
