@@ -175,6 +175,19 @@ def test_no_tracker_words():
     assert found == []
 
 
+PLACEHOLDER = re.compile(r"\{\{\s*\w+\s*\}\}|\bTODO\b|\bTBD\b|\bXXX\b")
+
+
+def test_no_placeholders_in_the_pages():
+    """Every number on a page was measured: no template slots ({{T_x}}), TODO, TBD or XXX left in a page."""
+    found = []
+    for rel in project_files():
+        if rel.endswith(".md"):
+            with open(os.path.join(ROOT, rel), encoding="utf-8") as f:
+                found += [f"{rel}:{i}: {ln.strip()[:100]}" for i, ln in enumerate(f, 1) if PLACEHOLDER.search(ln)]
+    assert found == []
+
+
 def names_above_banner_defined_below(path):
     """The module-level names the part above the banner uses that are defined below it."""
     with open(path) as f:
