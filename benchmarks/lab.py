@@ -17,7 +17,7 @@ the largest ||grad_a Q1|| and the final Q gap (expert minus non-expert actions).
 the figure only (--no-figure prints the summary alone).
 
 --gif renders one episode of each run's policy.pt side by side into one GIF (pillow, and MuJoCo's
-off-screen rendering: MUJOCO_GL=egl by default, or osmesa; see docs/reproduce.md, "Lab tools").
+off-screen rendering: MUJOCO_GL=egl by default, or osmesa; see docs/lab.md).
 """
 import argparse
 import math

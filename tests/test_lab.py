@@ -1,4 +1,4 @@
-"""The lab tools: the commands of docs/reproduce.md's "Lab tools" block, run at a tiny size (so the page's
+"""The lab: the commands of docs/lab.md's Part 1 block, run at a tiny size (so the page's
 commands cannot rot), and benchmarks/lab.py's summary, figure and GIF checked against the runs' own files."""
 import math
 import os
@@ -14,7 +14,7 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 import lab  # noqa: E402
 import report as RR  # noqa: E402
 
-PAGE = os.path.join(ROOT, "docs", "reproduce.md")
+PAGE = os.path.join(ROOT, "docs", "lab.md")
 # Appended to the page's commands (argparse: the last value of a flag wins): a 2,000-transition dataset and
 # 200 updates with two evaluations of one episode, small batches and held-out sets.
 TINY = {"make_contaminated.py": ["--size", "2000"],
@@ -26,8 +26,8 @@ SUMMARY = re.compile(r"^(?P<label>.+): final score (?P<score>-?\d+\.\d) \(mean o
 
 
 def page_commands():
-    """The lines of the bash block under "## Lab tools", as argv lists (a trailing & dropped, `wait` left out)."""
-    text = open(PAGE).read().split("## Lab tools", 1)[1]
+    """The lines of the first bash block under "## Part 1", as argv lists (a trailing & dropped, `wait` left out)."""
+    text = open(PAGE).read().split("## Part 1", 1)[1]
     block = text.split("```bash\n", 1)[1].split("```", 1)[0]
     return [shlex.split(line.rstrip(" &")) for line in block.splitlines() if line.strip() and line.strip() != "wait"]
 
@@ -159,3 +159,29 @@ def test_gif_of_both_policies_side_by_side(lab_runs, tmp_path):
         assert im.size == (2 * 48, 32)
         assert 2 <= im.n_frames <= frames  # pillow merges identical consecutive frames
     assert sorted(os.listdir(tmp_path)) == ["lab.gif"]
+
+
+def part1_table():
+    """{seed: row cells} of docs/lab.md's "Measured here" table."""
+    text = open(PAGE).read().split("### Measured here", 1)[1].split("\n\n| seed", 1)[1].split("\n\n", 1)[0]
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in ("| seed" + text).splitlines()[2:]]
+    return {int(r[0]): r[1:] for r in rows}
+
+
+def test_the_pages_part1_numbers_are_the_committed_runs():
+    """Every score and gradient in the lab's 3-seed table is recomputed from docs/results/lab/*/progress.csv:
+    final = mean of the last K = 4 of 20 evaluations (report.py's rule), the mean and the count below 10 over
+    the evaluations at 11k-20k, and the largest ||grad_a Q1(pi)|| on non-expert states."""
+    table = part1_table()
+    assert sorted(table) == [0, 1, 2]
+    for seed, cells in table.items():
+        got = []
+        runs = [os.path.join(ROOT, "docs", "results", "lab", f"{v}__s{seed}") for v in ("td3bc", "td3bc_pp")]
+        scores = [column(r, "eval/normalized_score") for r in runs]
+        assert [len(s) for s in scores] == [20, 20]
+        assert RR.final_k(20) == 4  # the "final" column: lab.py's K for 20 evaluations
+        got += [f"{sum(s[-4:]) / 4:.1f}" for s in scores]
+        got += [f"{sum(s[10:20]) / 10:.1f}" for s in scores]
+        got += [f"{sum(x < 10 for x in s[10:20])} of 10" for s in scores]
+        got += [f"{max(column(r, 'diag/grad_norm_policy_nonexpert')):.2f}" for r in runs]
+        assert cells[:8] == got, seed
