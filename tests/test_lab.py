@@ -1,5 +1,6 @@
 """The lab: the commands of docs/lab.md's Part 1 block, run at a tiny size (so the page's
 commands cannot rot), and benchmarks/lab.py's summary, figure and GIF checked against the runs' own files."""
+import json
 import math
 import os
 import re
@@ -177,6 +178,12 @@ def test_the_pages_part1_numbers_are_the_committed_runs():
     for seed, cells in table.items():
         got = []
         runs = [os.path.join(ROOT, "docs", "results", "lab", f"{v}__s{seed}") for v in ("td3bc", "td3bc_pp")]
+        for r, (gp, cr) in zip(runs, ((0.0, False), (1.0, True))):  # TD3+BC, then TD3BC++, as Part 1's lines
+            with open(os.path.join(r, "config.json")) as f:
+                config = json.load(f)
+            assert ({k: config[k] for k in ("dataset", "seed", "total_updates", "eval_every", "gp_lambda", "cr")}
+                    == {"dataset": "data/hopper-ER5-50k.npz", "seed": seed, "total_updates": 20000, "eval_every": 1000,
+                        "gp_lambda": gp, "cr": cr}), r
         scores = [column(r, "eval/normalized_score") for r in runs]
         assert [len(s) for s in scores] == [20, 20]
         assert RR.final_k(20) == 4  # the "final" column: lab.py's K for 20 evaluations
@@ -185,3 +192,31 @@ def test_the_pages_part1_numbers_are_the_committed_runs():
         got += [f"{sum(x < 10 for x in s[10:20])} of 10" for s in scores]
         got += [f"{max(column(r, 'diag/grad_norm_policy_nonexpert')):.2f}" for r in runs]
         assert cells[:8] == got, seed
+
+
+# The exercise table's rows: name -> (folder under docs/results/lab, the config it must have been run with)
+EXERCISES = {"GP off: CR alone": ("ex_gp_off", {"gp_lambda": 0.0, "cr": True, "gp_actions": "random"}),
+             "CR off: GP alone": ("ex_cr_off", {"gp_lambda": 1.0, "cr": False, "gp_actions": "random"}),
+             "GP at the policy's actions": ("ex_gp_policy", {"gp_lambda": 1.0, "cr": True, "gp_actions": "policy"}),
+             "less random data: TD3+BC on ER3": ("ex_td3bc_er3", {"gp_lambda": 0.0, "cr": False,
+                                                                 "dataset": "data/hopper-ER3-50k.npz"})}
+
+
+def test_the_pages_exercise_numbers_are_the_committed_runs():
+    """Each exercise row is recomputed from its committed progress.csv (as Part 1's table), and its run's
+    config.json has the one change the row names, at Part 1's length and dataset otherwise."""
+    text = open(PAGE).read().split("<!-- exercise table -->", 1)[1].split("\n\n", 1)[0]
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.strip().splitlines()[2:]]
+    assert sorted({r[0] for r in rows}) == sorted(EXERCISES) and len(rows) == 2 * len(EXERCISES)
+    for name, _change, seed, *cells in rows:
+        folder, want = EXERCISES[name]
+        run = os.path.join(ROOT, "docs", "results", "lab", f"{folder}__s{seed}")
+        with open(os.path.join(run, "config.json")) as f:
+            config = json.load(f)
+        expected = {"dataset": "data/hopper-ER5-50k.npz", "total_updates": 20000, "eval_every": 1000,
+                    "eval_episodes": 10, "seed": int(seed), **want}
+        assert {k: config[k] for k in expected} == expected, name
+        s = column(run, "eval/normalized_score")
+        assert len(s) == 20
+        assert cells == [f"{sum(s[-4:]) / 4:.1f}", f"{sum(s[10:20]) / 10:.1f}", f"{sum(x < 10 for x in s[10:20])} of 10",
+                         f"{max(column(run, 'diag/grad_norm_policy_nonexpert')):.2f}"], (name, seed)
