@@ -91,6 +91,7 @@ class Dataset:
     ratio: float  # share of non-expert transitions (None for EM)
     path: str  # as the commands name it
     build: list = None  # make_contaminated.py argv; None for a prebuilt --dataset-file
+    needs: "Dataset" = None  # the dataset whose file the build reads (the task's Expert file, ER0)
 
 
 @dataclasses.dataclass
@@ -157,7 +158,13 @@ def parse_dataset(spec):
 
 def plan_datasets(specs, files, size, data_dir=DATA_DIR):
     """The study's datasets: `files` [(TASK:SETTING, path)] are prebuilt (--dataset-file); any other
-    spec is built into <data_dir>/<task>-<setting>-<size>.npz."""
+    spec is built into <data_dir>/<task>-<setting>-<size>.npz. Where the study also has the task's
+    Expert dataset (TASK:ER0, the bundled expert's N transitions alone), the task's other builds read
+    their expert part from that file instead of rolling the expert out again: make_contaminated.py
+    keeps its first N - n rows, which are the rows `--paper TASK SETTING --local` rolls out (the same
+    policy, seed 0 and noise; tests/test_study.py checks that the arrays are equal). The expert's
+    rollout is what a build costs (54 min per 1M steps on a loaded 2-core Xeon), so a task's ER1-ER7
+    and EM then cost only their random or medium part."""
     prebuilt = {}
     for spec, path in files:
         task, setting, _ = parse_dataset(spec)
@@ -182,6 +189,14 @@ def plan_datasets(specs, files, size, data_dir=DATA_DIR):
             build += ["--non-expert", f"random:{LOCAL_TASKS[task]}"] if ratio > 0 else []
             build += ["--ratio", f"{ratio:g}", "--task", task, "--size", str(size)]
         out[key] = Dataset(key, task, setting, ratio, path, build + ["--out", path])
+    for d in out.values():  # the same datasets, their expert part read from the task's Expert file
+        expert = out.get(f"{d.task}-ER0")
+        if d.build and expert and expert.build and d is not expert:
+            other = (f"policy:experts/{d.task}_medium.pt" if d.setting == "EM" else f"random:{LOCAL_TASKS[d.task]}")
+            mix = ["--setting", d.setting] if d.setting in PAPER_SETTINGS else ["--ratio", f"{d.ratio:g}"]
+            d.build = ["python", "make_contaminated.py", "--expert", f"npz:{expert.path}", "--non-expert", other,
+                       *mix, "--task", d.task, "--size", str(size), "--out", d.path]
+            d.needs = expert
     return list(out.values())
 
 
@@ -311,7 +326,7 @@ def estimate(plan, jobs, ray):
     where = "spread over the Ray cluster's CPUs" if ray else f"≈ {hours / jobs:.1f} h with --jobs {jobs}"
     return (f"estimate: ≈ {hours:.1f} CPU-hours of training ({where}), at the speeds measured on {MEASURED_ON} "
             "(datasets not counted: their policy rollouts cost the most, 54 min for 1M expert steps "
-            "on a loaded 2-core Xeon)"), hours
+            "on a loaded 2-core Xeon; with TASK:ER0 in the grid, a task's other datasets reuse its rollout)"), hours
 
 
 # ---------------------------------------------------------------- one run (local pool or Ray task)
@@ -336,11 +351,22 @@ def _spawn(argv, log):
     return proc
 
 
+def build_job(d, out):
+    """What ensure_dataset needs to build dataset `d` (and the dataset its build reads)."""
+    return {"dataset": d.path, "build": d.build, "build_log": cmd_path(os.path.join(out, "logs", f"build__{d.key}.log")),
+            "needs": build_job(d.needs, out) if d.needs else None}
+
+
 def ensure_dataset(job, register):
-    """Build the run's dataset unless its file exists; one build per machine (flock on <path>.lock)."""
+    """Build the run's dataset unless its file exists; one build per machine (flock on <path>.lock).
+    A build that reads another dataset's file (job["needs"]) builds that one first."""
     path = abs_path(job["dataset"])
     if not job["build"] or os.path.isfile(path):
         return 0
+    if job.get("needs"):
+        rc = ensure_dataset(job["needs"], register)
+        if rc != 0 or not os.path.isfile(abs_path(job["needs"]["dataset"])):
+            return rc or 1
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path + ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
@@ -352,7 +378,7 @@ def ensure_dataset(job, register):
 
 
 def execute(job, register=None):
-    """Run one job {name, argv, log, dataset, build, build_log}: its dataset first where needed, then the
+    """Run one job {name, argv, log, dataset, build, build_log, needs}: its dataset first where needed, then the
     trainer. register(proc) -> exit code waits for the process (the local pool tracks it there to stop
     it on Ctrl-C); by default the wait loop here passes a KeyboardInterrupt (Ray's cancel) on as SIGINT."""
     register = register or _wait
@@ -530,6 +556,7 @@ def manifest(args, argv, scale, datasets, runs, records, previous):
     out_runs += [r for r in previous.get("runs", []) if r.get("name") not in names]  # earlier invocations' runs stay
     data = [{"key": d.key, "task": d.task, "setting": d.setting, "ratio": d.ratio, "path": d.path,
              "build_command": shell(d.build) if d.build else None,
+             "build_reads": d.needs.path if d.needs else None,
              "build_log": cmd_path(os.path.join(args.out, "logs", f"build__{d.key}.log")) if d.build else None,
              "build_status": ("ok" if os.path.isfile(abs_path(d.path)) else "pending") if d.build else None}
             for d in datasets] + [d for d in previous.get("datasets", []) if d.get("key") not in keys]
@@ -666,8 +693,7 @@ def main(argv=None):
                 rec.update(status="failed", error=str(e))
                 continue
         d = ds_of[run.dataset]
-        jobs.append({"name": run.name, "argv": cmd, "log": run.log, "dataset": d.path, "build": d.build,
-                     "build_log": cmd_path(os.path.join(out, "logs", f"build__{d.key}.log"))})
+        jobs.append({"name": run.name, "argv": cmd, "log": run.log, **build_job(d, out)})
     jobs.sort(key=lambda j: VARIANTS[by_name[j["name"]].variant].script != "bear_pp.py")  # the slow trainer first
     write_json(path, manifest(args, argv, scale, datasets, runs, records, previous))
 

@@ -916,6 +916,46 @@ def test_a_dataset_is_built_once_for_the_runs_that_share_it(tmp_path):
     assert json.loads((out / "study.json").read_text())["datasets"][0]["build_status"] == "ok"
 
 
+def test_a_tasks_datasets_take_their_expert_part_from_its_expert_file(tmp_path):
+    # Where the grid has TASK:ER0 (the bundled expert's N transitions alone), the task's ER-r and EM
+    # builds read their expert part from that file instead of rolling the expert out again. The
+    # arrays must be the ones `--paper TASK SETTING --local` makes: the first N - n rows of the same
+    # rollout (policy, seed 0, noise), then the same random (seed 1) or medium (seed 1) rows.
+    data = tmp_path / "data"
+    plan = {d.key: d for d in RP.plan_datasets(["hopper:ER3", "hopper:EM", "hopper:ER0", "walker2d:ER5"], [],
+                                               300, str(data))}
+    er0 = str(data / "hopper-ER0-300.npz")
+    assert plan["hopper-ER0"].needs is None and plan["hopper-ER0"].build[2:4] == ["--expert",
+                                                                                 "policy:experts/hopper_expert.pt"]
+    assert plan["hopper-ER3"].needs is plan["hopper-ER0"] and plan["hopper-EM"].needs is plan["hopper-ER0"]
+    assert plan["hopper-ER3"].build == ["python", "make_contaminated.py", "--expert", f"npz:{er0}", "--non-expert",
+                                        "random:Hopper-v5", "--setting", "ER3", "--task", "hopper", "--size", "300",
+                                        "--out", str(data / "hopper-ER3-300.npz")]
+    assert plan["hopper-EM"].build[3:8] == [f"npz:{er0}", "--non-expert", "policy:experts/hopper_medium.pt",
+                                            "--setting", "EM"]
+    assert plan["walker2d-ER5"].needs is None and "--paper" in plan["walker2d-ER5"].build  # no walker2d ER0 here
+
+    # The grid builds ER0 first (the runs on ER3 and EM wait for it), then the two that read it.
+    out = tmp_path / "study"
+    res = run_cli("reproduce.py", "--variants", "BC", "--datasets", "hopper:ER3", "hopper:EM", "hopper:ER0",
+                  "--dataset-size", "300", "--data-dir", str(data), "--jobs", "2", *TINY, "--out", str(out))
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "3 finished" in res.stdout
+    study = {d["key"]: d for d in json.loads((out / "study.json").read_text())["datasets"]}
+    assert study["hopper-ER3"]["build_reads"] == er0 and study["hopper-ER0"]["build_reads"] is None
+    sys.path.insert(0, ROOT)
+    import make_contaminated as MC
+    for setting in ("ER3", "EM"):
+        ref = tmp_path / f"paper-{setting}.npz"
+        assert MC.main(["--paper", "hopper", setting, "--local", "--size", "300", "--out", str(ref),
+                        "--experts-dir", os.path.join(ROOT, "experts")]) in (0, None)
+        with np.load(ref, allow_pickle=False) as a, np.load(data / f"hopper-{setting}-300.npz", allow_pickle=False) as b:
+            arrays = [k for k in a.files if k != "metadata"]
+            assert sorted(arrays) == sorted(k for k in b.files if k != "metadata")
+            for k in arrays:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"{setting} {k}")
+
+
 def test_an_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path):
     _need_ray()
     data = write_dataset(tmp_path / "tiny.npz", n=50)
