@@ -592,7 +592,9 @@ def read_npz(path):
     if meta.get("format") != FORMAT:
         raise UsageError(f"{path}: metadata format is {meta.get('format')!r}, not {FORMAT!r}; see docs/datasets.md")
     ref = (meta["ref_min_score"], meta["ref_max_score"]) if meta.get("ref_max_score") is not None else None
-    return arrays, {"path": os.path.abspath(path), "setting": meta.get("setting")}, meta.get("env_id"), ref
+    # The file's own sources go along (a file built from another keeps the provenance of that one's rows)
+    info = {"path": os.path.abspath(path), "setting": meta.get("setting"), "sources": meta.get("sources")}
+    return arrays, {k: v for k, v in info.items() if v is not None}, meta.get("env_id"), ref
 
 
 def make_env(env_id):

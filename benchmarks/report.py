@@ -482,8 +482,14 @@ def expert_reference(task, runs, overrides, read_datasets=True):
                 break
     if ref["dataset"]:
         ref.update(score=ref["dataset"][0], label=ref["dataset"][1])
+    def flat(sources):  # an npz: source carries that file's own sources (a dataset built from another)
+        for src in sources or []:
+            yield src
+            if str(src.get("spec", "")).startswith("npz:") and src.get("role") == "expert":
+                yield from flat(src.get("sources"))
+
     for cfg in configs:
-        for src in (cfg.get("dataset_metadata") or {}).get("sources") or []:
+        for src in flat((cfg.get("dataset_metadata") or {}).get("sources")):
             spec = str(src.get("spec", ""))
             path = (_policy_file(spec[len("policy:"):], src.get("sha256"))
                     if src.get("role") == "expert" and spec.startswith("policy:") else None)

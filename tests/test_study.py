@@ -954,6 +954,13 @@ def test_a_tasks_datasets_take_their_expert_part_from_its_expert_file(tmp_path):
             assert sorted(arrays) == sorted(k for k in b.files if k != "metadata")
             for k in arrays:
                 np.testing.assert_array_equal(a[k], b[k], err_msg=f"{setting} {k}")
+            # the file names the policy its expert rows came from, through the file it read them from
+            inner = json.loads(str(b["metadata"]))["sources"][0]
+            assert inner["spec"] == f"npz:{er0}" and inner["sources"][0]["spec"] == "policy:experts/hopper_expert.pt"
+    # so the report finds the expert's held-out score for a run on such a file, without the dataset files
+    _, runs, _ = RR.load_folders([str(out)])
+    on_er3 = [r for r in runs if r.setting == "ER3"]
+    assert "held-out evaluation" in RR.expert_reference("hopper", on_er3, {}, read_datasets=False)["label"]
 
 
 def test_an_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path):
