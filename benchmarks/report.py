@@ -204,6 +204,11 @@ def setting_key(setting):
         return (1, 0.0, setting)
 
 
+def label(setting):
+    """A setting as the tables name it: ER0 (the expert's transitions alone) is the paper's "Expert" row."""
+    return "Expert" if setting == "ER0" else setting
+
+
 def task_key(task):
     return (TASK_ORDER.index(task) if task in TASK_ORDER else len(TASK_ORDER), task)
 
@@ -539,6 +544,85 @@ def verdicts(cells, expert):
     return out
 
 
+# ---------------------------------------------------------------- the whole table: TD3+BC against TD3BC++
+HOLDS_WITHIN, FAILS_BELOW, COSTS_NOTHING, OPEN_WITHIN = 10.0, 50.0, 5.0, 15.0
+STANDING_RULE = (f"a variant *holds* when its score is at least the expert level minus {HOLDS_WITHIN:g} and no seed "
+                 f"falls ({FALL_RULE}); it *fails* when its score is below {FAILS_BELOW:g}; *falls* when a seed fell "
+                 f"and it does not fail; *partial* otherwise")
+
+
+def fell(r):
+    """Whether run r fell by FALL_RULE."""
+    drop = held_levels(*r.series(SCORE))[2]
+    return drop is not None and drop[0] > FALL_POINTS
+
+
+def standing(cell, level):
+    """'holds', 'fails', 'falls', 'partial' (STANDING_RULE), 'running' while a run is unfinished, None unmeasured."""
+    if cell is None or cell.mean is None:
+        return None
+    if any(not r.done for r in cell.runs):
+        return "running"
+    if cell.mean < FAILS_BELOW:
+        return "fails"
+    if any(fell(r) for r in cell.runs):
+        return "falls"
+    return "holds" if level is not None and cell.mean >= level - HOLDS_WITHIN else "partial"
+
+
+def pair_verdict(b, p, level):
+    """The verdict of one cell of the paper's Table 1 from TD3+BC's (b) and TD3BC++'s (p) cells, and whether
+    it is open (fewer than 3 seeds, and the two within OPEN_WITHIN points of each other below the expert
+    level, or TD3BC++ more than COSTS_NOTHING points below TD3+BC: the opposite of the paper's direction)."""
+    bs, ps = standing(b, level), standing(p, level)
+    if bs in (None, "running") or ps in (None, "running"):
+        return "pending (a run is unfinished)" if "running" in (bs, ps) else "pending (not run)", False
+    gap = p.mean - b.mean
+    if bs == "holds" and ps == "holds":
+        text = ("**TD3BC++ ≥ TD3+BC − 5**: GP and CR cost nothing" if gap >= -COSTS_NOTHING
+                else f"both hold; TD3BC++ {-gap:.1f} points below TD3+BC")
+    elif bs == "holds":
+        text = f"**TD3+BC holds, TD3BC++ {ps}** ({-gap:.1f} points below)" if gap < 0 else f"TD3+BC holds, TD3BC++ {ps}"
+    elif ps == "holds":
+        text = f"**TD3+BC {bs}, TD3BC++ holds**"
+    else:
+        text = f"neither holds (TD3+BC {bs}, TD3BC++ {ps}; TD3BC++ {gap:+.1f})"
+    below = level is not None and max(b.mean, p.mean) < level - HOLDS_WITHIN
+    opened = min(len(b.seeds), len(p.seeds)) < 3 and ((below and abs(gap) <= OPEN_WITHIN) or gap < -COSTS_NOTHING)
+    return text, opened
+
+
+def whole_table(rows, cells, experts, levels, label):
+    """The markdown of the section on the paper's two claims, one row per Table 1 cell with TD3+BC or TD3BC++."""
+    body, opened = [], []
+    for t, s in rows:
+        b, p = cells[(t, s)].get("td3bc"), cells[(t, s)].get("td3bc_pp")
+        if (b is None and p is None) or (t, s, "td3bc") not in PAPER:
+            continue
+        level = levels.get(t, experts[(t, s)]["score"])
+        text, is_open = pair_verdict(b, p, level)
+        opened += [f"{t} {label(s)}"] if is_open else []
+        ours = [DASH if standing(c, level) is None else f"{fmt_score(c)} ({standing(c, level)})" for c in (b, p)]
+        body.append([t, label(s), f"{fmt_runs(b)} / {fmt_runs(p)}", PAPER.get((t, s, "td3bc"), DASH),
+                     PAPER.get((t, s, "td3bc_pp"), DASH), *ours,
+                     DASH if level is None else f"{level:.1f}", text + (" — *open: seeds 1–2*" if is_open else "")])
+    if not body:
+        return []
+    given = sorted(levels)
+    return ["## The paper's two claims, cell by cell: TD3+BC against TD3BC++", "",
+            "The paper claims that TD3BC++ holds where TD3+BC fails on contaminated data, and that GP and CR cost "
+            "nothing where TD3+BC already holds. One row per cell of its Table 1 that has a TD3+BC or TD3BC++ run "
+            f"here; scores as in Table 1. Rule: {STANDING_RULE}. The expert level is "
+            + (f"given with --expert-level for {', '.join(given)} (else " if given else "")
+            + "the Expert column of Table 1" + (")" if given else "") + ". A cell is *open* (its verdict needs "
+            f"seeds 1–2) with fewer than 3 seeds when the two are within {OPEN_WITHIN:g} points of each other and "
+            f"both below the expert level minus {HOLDS_WITHIN:g}, or when TD3BC++ is more than {COSTS_NOTHING:g} "
+            "points below TD3+BC (the opposite of the paper's direction).", "",
+            table(["Task", "Setting", "Seeds · updates (TD3+BC / TD3BC++)", "Paper TD3+BC", "Paper TD3BC++", "TD3+BC",
+                   "TD3BC++", "Expert level", "Verdict"], body), "",
+            f"Open: {', '.join(opened)}." if opened else "No cell is open by the rule."]
+
+
 # ---------------------------------------------------------------- the markdown
 def table(header, body):
     return "\n".join(["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
@@ -559,11 +643,12 @@ def speeds(folders):
 
 
 def build_report(folders, final_evals=None, md_path=None, plot_dir=None, expert_scores=None, hist_rows=None,
-                 plots=True, preamble=None, command=None, read_datasets=True, long_folders=()):
+                 plots=True, preamble=None, command=None, read_datasets=True, long_folders=(), expert_levels=None):
     """Write the markdown report (and the figures); returns (text, [png paths], notes). final_evals: K, or None
     for each run's final_k. preamble: the page's
     own text; a line `<!-- report -->` in it marks where the report goes (default: after it). long_folders:
-    runs that appear only in the "past 150k" section (with the folders' own runs beyond 150k)."""
+    runs that appear only in the "past 150k" section (with the folders' own runs beyond 150k). expert_levels:
+    {task: level} the whole-table section's "holds" compares with (default: the expert score)."""
     folders = [folders] if isinstance(folders, (str, os.PathLike)) else list(folders)
     folders, runs, notes = load_folders(folders)
     extra = []
@@ -592,7 +677,7 @@ def build_report(folders, final_evals=None, md_path=None, plot_dir=None, expert_
 
     def paper_row(t, s):
         got = [PAPER.get((t, s, v), DASH) for v in variants]
-        return [[t, f"{s}, paper", *got, ""]] if any(x != DASH for x in got) and (t, s) not in short else []
+        return [[t, f"{label(s)}, paper", *got, ""]] if any(x != DASH for x in got) and (t, s) not in short else []
 
     def expert_text(row):
         e = experts[row]
@@ -609,7 +694,7 @@ def build_report(folders, final_evals=None, md_path=None, plot_dir=None, expert_
     paper_text = (f"Rows \"paper\": the paper's Table 1 (D4RL data, 1M updates, 5 seeds; no +GP/+CR columns there), "
                   f"for settings whose longest run reached {fmt_steps(PAPER_ROWS_FROM)} updates (a tenth of the paper's): "
                   f"a shorter run has not had the time to collapse or recover that the paper's runs had"
-                  + ("; left out here: " + ", ".join(f"{t} {s} ({fmt_steps(reached[(t, s)])} updates)" for t, s in short)
+                  + ("; left out here: " + ", ".join(f"{t} {label(s)} ({fmt_steps(reached[(t, s)])} updates)" for t, s in short)
                      if short else "") + ".")
     md = [f"Written by `{command}` from {len(runs)} run folders in {len(folders)} folder(s){long_note}.", "",
           "## Table 1: normalised score", "",
@@ -617,20 +702,22 @@ def build_report(folders, final_evals=None, md_path=None, plot_dir=None, expert_
           f"(population std). {paper_text} Expert: the score the verdicts compare with / the dataset's own expert "
           "episodes where that differs.", "",
           table(["Task", "Setting", *(R.VARIANTS[v].name for v in variants), "Expert"],
-                [r for t, s in rows for r in [[t, s, *(fmt_score(cells[(t, s)].get(v)) for v in variants),
+                [r for t, s in rows for r in [[t, label(s), *(fmt_score(cells[(t, s)].get(v)) for v in variants),
                                                expert_text((t, s))], *paper_row(t, s)]]), "",
           "## Peak score (seed mean) and the update where it occurred", "",
           table(["Task", "Setting", *(R.VARIANTS[v].name for v in variants)],
-                [[t, s, *(fmt_peak(cells[(t, s)].get(v)) for v in variants)] for t, s in rows]), "",
+                [[t, label(s), *(fmt_peak(cells[(t, s)].get(v)) for v in variants)] for t, s in rows]), "",
           "## Runs found: seeds with evaluations · updates reached", "",
           table(["Task", "Setting", *(R.VARIANTS[v].name for v in variants)],
-                [[t, s, *(fmt_runs(cells[(t, s)].get(v)) for v in variants)] for t, s in rows]), "",
+                [[t, label(s), *(fmt_runs(cells[(t, s)].get(v)) for v in variants)] for t, s in rows]), "",
           "## Verdicts (measured)", "", f"Rule: {COLLAPSE_RULE}; ++ variants against the expert score: within 10 points.", ""]
     for row in rows:
         facts = verdicts(cells[row], experts[row])
         ups = max(r.updates for c in cells[row].values() for r in c.runs)
-        md.append(f"- **{row[0]} {row[1]}** (updates reached: up to {fmt_steps(ups)}): "
+        md.append(f"- **{row[0]} {label(row[1])}** (updates reached: up to {fmt_steps(ups)}): "
                   + (" ".join(facts) or f"{DASH} (neither TD3+BC/TD3BC++ nor BEAR-QL/BEAR++ evaluated)"))
+    claims = whole_table(rows, cells, experts, expert_levels or {}, label)
+    md += ["", *claims] if claims else []
     pngs = []
     if beyond:
         md += ["", f"## Past {fmt_steps(LONG_AFTER)} updates", "",
@@ -767,6 +854,9 @@ def main(argv=None):
     p.add_argument("--expert-score", action="append", default=[], metavar="TASK=SCORE",
                    help="the expert score the verdicts compare with (default: the expert's held-out evaluation, "
                         "else the dataset's expert episodes)")
+    p.add_argument("--expert-level", action="append", default=[], metavar="TASK=SCORE",
+                   help="the expert level that 'holds' compares with in the section on the paper's two claims "
+                        "(default: the expert score of --expert-score)")
     p.add_argument("--no-dataset-files", action="store_true",
                    help="do not read the dataset files the runs name (the expert part's return, a second reference), "
                         "so the page depends on the given folders and the expert policy files only")
@@ -784,13 +874,16 @@ def main(argv=None):
         size = export_study(args.folder[0], args.export)
         print(f"exported {args.folder[0]} to {args.export} ({size / 1e6:.1f} MB)")
         return 0
-    overrides = {}
-    for item in args.expert_score:
-        task, sep, value = item.partition("=")
-        try:
-            overrides[R.TASK_ALIASES.get(task.lower(), task.lower())] = float(value) if sep else float("x")
-        except ValueError:
-            raise R.UsageError(f"bad --expert-score {item!r}; write TASK=SCORE, e.g. walker2d=95.3")
+    def task_scores(items, flag):
+        out = {}
+        for item in items:
+            task, sep, value = item.partition("=")
+            try:
+                out[R.TASK_ALIASES.get(task.lower(), task.lower())] = float(value) if sep else float("x")
+            except ValueError:
+                raise R.UsageError(f"bad {flag} {item!r}; write TASK=SCORE, e.g. walker2d=95.3")
+        return out
+    overrides, levels = task_scores(args.expert_score, "--expert-score"), task_scores(args.expert_level, "--expert-level")
     hist = [R.parse_dataset(item)[:2] for item in args.hist_setting] or None
     preamble = None
     if args.preamble:
@@ -801,7 +894,7 @@ def main(argv=None):
             raise R.UsageError(f"cannot read --preamble {args.preamble} ({e.strerror}); pass a markdown file")
     _, pngs, notes = build_report(args.folder, args.final_evals, args.md, args.plots, overrides, hist,
                                   not args.no_plots, preamble, command_line(argv, args.folder),
-                                  not args.no_dataset_files, args.long)
+                                  not args.no_dataset_files, args.long, levels)
     for n in notes:
         print(f"note: {n}", file=sys.stderr)
     md_path = args.md or os.path.join(args.folder[0], "report.md")

@@ -485,6 +485,41 @@ def section_rows(md, heading):
     return rows
 
 
+def test_the_papers_two_claims_cell_by_cell_by_hand(tmp_path):
+    """The section that checks both of the paper's claims (TD3BC++ holds where TD3+BC fails; GP and CR cost
+    nothing where TD3+BC holds), each verdict worked out by hand from the scores below: final K = 3, expert
+    level 84.7, holds = score >= 74.7 and no seed falls (a 3-evaluation stretch > 30 points below an earlier
+    3-evaluation plateau), fails = score < 50."""
+    study = tmp_path / "grid"
+    write_run(study, "td3bc__hopper-ER1__s0", [80, 82, 84, 83, 85])  # final 84.0: holds
+    write_run(study, "td3bc_pp__hopper-ER1__s0", [80, 81, 82, 80, 81])  # 81.0: holds, 3.0 below: costs nothing
+    write_run(study, "td3bc__hopper-ER3__s0", [90, 90, 90, 20, 20, 20])  # 20.0 < 50: fails
+    write_run(study, "td3bc_pp__hopper-ER3__s0", [85] * 6)
+    write_run(study, "td3bc__hopper-ER5__s0", [85, 85, 85, 40, 40, 40, 80, 80, 80])  # fell 45 points, ends at 80
+    write_run(study, "td3bc_pp__hopper-ER5__s0", [80] * 9)
+    write_run(study, "td3bc__hopper-ER7__s0", [70] * 5)  # 70 < 74.7: partial
+    write_run(study, "td3bc_pp__hopper-ER7__s0", [65] * 5)  # partial, 5 below, both below 74.7: open
+    write_run(study, "td3bc__hopper-EM__s0", [90] * 5)
+    write_run(study, "td3bc_pp__hopper-EM__s0", [80] * 5)  # holds but 10 below TD3+BC: open (against the paper)
+    write_run(study, "td3bc__hopper-ER0__s0", [85] * 5)
+    write_run(study, "td3bc_pp__hopper-ER0__s0", [85] * 3, done=False)
+    write_run(study, "td3bc__hopper-ER4__s0", [85] * 5)  # not a cell of the paper's table: no row
+    md, _, _ = RR.build_report(str(study), final_evals=3, plots=False, expert_levels={"hopper": 84.7})
+    rows = section_rows(md, "The paper's two claims")
+    verdict = {k: v[-1] for k, v in rows.items()}
+    assert verdict[("hopper", "ER1")] == "**TD3BC++ ≥ TD3+BC − 5**: GP and CR cost nothing"
+    assert verdict[("hopper", "ER3")] == "**TD3+BC fails, TD3BC++ holds**"
+    assert verdict[("hopper", "ER5")] == "**TD3+BC falls, TD3BC++ holds**"
+    assert verdict[("hopper", "ER7")] == "neither holds (TD3+BC partial, TD3BC++ partial; TD3BC++ -5.0) — *open: seeds 1–2*"
+    assert verdict[("hopper", "EM")] == "both hold; TD3BC++ 10.0 points below TD3+BC — *open: seeds 1–2*"
+    assert verdict[("hopper", "Expert")] == "pending (a run is unfinished)"
+    assert ("hopper", "ER4") not in rows
+    assert rows[("hopper", "ER3")][:6] == ["1 · 6k / 1 · 6k", "112.1 ± 0.2", "112.2 ± 0.2", "20.0 ± 0.0 (fails)",
+                                           "85.0 ± 0.0 (holds)", "84.7"]
+    assert "Open: hopper EM, hopper ER7." in md  # in Table 1 order
+    assert ("hopper", "Expert") in section_rows(md, "Table 1: normalised score")  # ER0 is the paper's Expert row
+
+
 def test_report_table_by_hand(hand_study):
     md, _, notes = RR.build_report(str(hand_study), final_evals=3, plots=False, expert_scores={"walker2d": 100.0})
     assert "| Task | Setting | TD3+BC | TD3BC++ | BEAR-QL | Expert |" in md
