@@ -970,12 +970,14 @@ def test_a_tasks_datasets_take_their_expert_part_from_its_expert_file(tmp_path):
                                             "--setting", "EM"]
     assert plan["walker2d-ER5"].needs is None and "--paper" in plan["walker2d-ER5"].build  # no walker2d ER0 here
 
-    # The grid builds ER0 first (the runs on ER3 and EM wait for it), then the two that read it.
+    # The grid builds ER0 first (the run on ER3 waits for it), then the one that reads it; EM is built here
+    # through the same path a run takes (its dataset, after the one it reads).
     out = tmp_path / "study"
-    res = run_cli("reproduce.py", "--variants", "BC", "--datasets", "hopper:ER3", "hopper:EM", "hopper:ER0",
+    res = run_cli("reproduce.py", "--variants", "BC", "--datasets", "hopper:ER3", "hopper:ER0",
                   "--dataset-size", "300", "--data-dir", str(data), "--jobs", "2", *TINY, "--out", str(out))
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "3 finished" in res.stdout
+    assert "2 finished" in res.stdout
+    assert RP.ensure_dataset(RP.build_job(plan["hopper-EM"], str(out)), RP._wait) == 0
     study = {d["key"]: d for d in json.loads((out / "study.json").read_text())["datasets"]}
     assert study["hopper-ER3"]["build_reads"] == er0 and study["hopper-ER0"]["build_reads"] is None
     sys.path.insert(0, ROOT)
