@@ -97,7 +97,10 @@ def parse_args(argv=None):
                    help="the paper's exact recipe, e.g. --paper walker2d ER3, --paper door EC5, --paper hopper EM")
     p.add_argument("--local", action=argparse.BooleanOptionalAction, default=False,
                    help="with --paper: bundled policies (experts/) and random: rollouts instead of D4RL files")
-    p.add_argument("--out", type=str, required=True, help="output .npz file")
+    p.add_argument("--out", type=str, default=None, help="output .npz file (required unless --describe)")
+    p.add_argument("--describe", type=str, default=None, metavar="FILE",
+                   help="print what a dataset file holds (per part: episodes, returns, action spread; the expert's "
+                        "share of the episodes' first steps) and build nothing")
     p.add_argument("--force", action=argparse.BooleanOptionalAction, default=False,
                    help="overwrite --out if it exists")
     p.add_argument("--seed", type=int, default=0, help="seed of random:/policy: rollouts (default %(default)s)")
@@ -794,6 +797,45 @@ def stats_table(meta):
     return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, width)).rstrip() for line in (head, row))
 
 
+START_STEPS = 10  # "the start": an episode's first 10 transitions
+
+
+def describe(path):
+    """What a dataset file holds, as text: per part (expert / non-expert rows) the transitions, episodes,
+    mean episode length, mean normalised return of its complete episodes (ended by a terminal, or as long
+    as the part's longest), the action std (mean over dimensions) and mean ||a||^2; then the expert's share
+    of the transitions at the episodes' first START_STEPS steps: every evaluation starts there, and a part
+    whose episodes are short (uniform random actions end a hopper episode in ~22 steps) owns the start."""
+    data, _, _, _ = read_npz(path)
+    meta = json.loads(str(np.load(path, allow_pickle=False)["metadata"]))
+    data = check_dataset(data, path, labels=True)
+    ends = data["terminals"] | data["timeouts"]
+    ends[-1] = True
+    first = np.concatenate([[0], np.flatnonzero(ends)[:-1] + 1])  # each episode's first row
+    length = np.diff(np.concatenate([first, [len(ends)]]))
+    step = np.arange(len(ends)) - np.repeat(first, length)  # each row's step within its episode
+    returns = np.add.reduceat(data["rewards"].astype(np.float64), first)
+    lo, hi = meta.get("ref_min_score"), meta.get("ref_max_score")
+    lines = [f"{path}: {meta.get('task') or meta.get('env_id')} ({meta.get('env_id')}), {meta.get('setting')}, "
+             f"{n_rows(data):,} transitions",
+             f"{'part':<11} {'transitions':>12} {'episodes':>9} {'mean length':>12} {'return (norm.)':>15} "
+             f"{'action std':>11} {'mean |a|^2':>11}"]
+    for name, rows in (("expert", data["is_expert"]), ("non-expert", ~data["is_expert"])):
+        if not rows.any():
+            continue
+        ep = rows[first]  # an episode belongs to the part of its first row (parts meet at a cut)
+        done = data["terminals"][first + length - 1] | (length == length[ep].max())
+        ret = returns[ep & done]
+        norm = f"{100 * (ret.mean() - lo) / (hi - lo):.1f}" if len(ret) and lo is not None else "—"
+        act = data["actions"][rows]
+        lines.append(f"{name:<11} {int(rows.sum()):>12,} {int(ep.sum()):>9,} {length[ep].mean():>12.1f} {norm:>15} "
+                     f"{act.std(axis=0).mean():>11.3f} {(act.astype(np.float64) ** 2).sum(1).mean():>11.3f}")
+    start = step < START_STEPS
+    lines.append(f"expert share of the transitions at episode steps 0-{START_STEPS - 1}: "
+                 f"{100 * data['is_expert'][start].mean():.1f} % (of {int(start.sum()):,})")
+    return "\n".join(lines)
+
+
 class Progress:
     """Prints `label: 30% (n/total ...)` to stderr at every 10 % of `total`."""
 
@@ -852,6 +894,11 @@ def concat(parts):
 def main(argv=None):
     try:
         args = parse_args(argv)
+        if args.describe:
+            print(describe(args.describe))
+            return 0
+        if not args.out:
+            raise UsageError("no --out given; pass --out FILE.npz (or --describe FILE to read one)")
         for flag, value in (("--size", args.size), ("--non-expert-size", args.non_expert_size)):
             if value is not None and value <= 0:
                 raise UsageError(f"{flag} {value} is not a positive number of transitions; pass e.g. {flag} 1000000")

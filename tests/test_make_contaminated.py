@@ -758,3 +758,32 @@ def test_written_files_take_the_users_umask(tmp_path, umask):
         os.umask(old)
     assert (tmp_path / "d.npz").stat().st_mode & 0o777 == 0o666 & ~umask
     assert os.listdir(tmp_path) == ["d.npz"]
+
+
+def test_describe_counts_each_part_and_who_owns_the_episode_starts(tmp_path, capsys):
+    """--describe by hand: expert episodes of 12 (cut) and 8 (terminal) steps, then three 3-step terminal
+    episodes of the other part; rewards 1 per step, reference scores 0..100, so returns normalise to themselves.
+    At episode steps 0-9: 10 + 8 expert rows and 3 * 3 others, so the expert's share is 18 / 27."""
+    n_exp, lengths = 20, [12, 8, 3, 3, 3]
+    n = sum(lengths)
+    term, tout = np.zeros(n, bool), np.zeros(n, bool)
+    ends = np.cumsum(lengths) - 1
+    term[ends[1:]], tout[ends[0]] = True, True
+    act = np.zeros((n, 3), np.float32)
+    act[n_exp:] = [[1.0, -1.0, 0.0]]  # the others: ||a||^2 = 2, std 0
+    act[:n_exp:2, 0] = 0.5  # the expert: first dim 0.5 / 0 alternately (std 0.25), so mean std 0.25 / 3
+    meta = {"format": "contaminated-v1", "env_id": "Hopper-v5", "ref_min_score": 0.0, "ref_max_score": 100.0,
+            "setting": "expert-random-29", "task": "hopper"}
+    path = tmp_path / "hand.npz"
+    np.savez_compressed(path, observations=np.zeros((n, 11), np.float32), actions=act,
+                        rewards=np.ones(n, np.float32), next_observations=np.zeros((n, 11), np.float32),
+                        terminals=term, timeouts=tout, is_expert=np.arange(n) < n_exp,
+                        metadata=np.array(json.dumps(meta)))
+    assert mc.main(["--describe", str(path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == f"{path}: hopper (Hopper-v5), expert-random-29, 29 transitions"
+    assert out[2].split() == ["expert", "20", "2", "10.0", "10.0", f"{0.25 / 3:.3f}", f"{0.125:.3f}"]
+    assert out[3].split() == ["non-expert", "9", "3", "3.0", "3.0", "0.000", "2.000"]
+    assert out[4] == f"expert share of the transitions at episode steps 0-9: {100 * 18 / 27:.1f} % (of 27)"
+    assert mc.main(["--describe", str(tmp_path / "missing.npz")]) == 2  # one line, no traceback
+    assert mc.main(["--paper", "hopper", "ER3", "--local"]) == 2  # a build still needs --out
