@@ -559,10 +559,12 @@ def fell(r):
 
 def standing(cell, level):
     """'holds', 'fails', 'falls', 'partial' (STANDING_RULE), 'running' while a run is unfinished, None unmeasured."""
-    if cell is None or cell.mean is None:
+    if cell is None or not cell.runs:
         return None
     if any(not r.done for r in cell.runs):
         return "running"
+    if cell.mean is None:
+        return None
     if cell.mean < FAILS_BELOW:
         return "fails"
     if any(fell(r) for r in cell.runs):
@@ -602,7 +604,8 @@ def whole_table(rows, cells, experts, levels, label):
         level = levels.get(t, experts[(t, s)]["score"])
         text, is_open = pair_verdict(b, p, level)
         opened += [f"{t} {label(s)}"] if is_open else []
-        ours = [DASH if standing(c, level) is None else f"{fmt_score(c)} ({standing(c, level)})" for c in (b, p)]
+        ours = [DASH if standing(c, level) is None else f"{fmt_score(c)} ({standing(c, level)})".replace(f"{DASH} (", "(")
+                for c in (b, p)]
         body.append([t, label(s), f"{fmt_runs(b)} / {fmt_runs(p)}", PAPER.get((t, s, "td3bc"), DASH),
                      PAPER.get((t, s, "td3bc_pp"), DASH), *ours,
                      DASH if level is None else f"{level:.1f}", text + (" — *open: seeds 1–2*" if is_open else "")])

@@ -504,6 +504,7 @@ def test_the_papers_two_claims_cell_by_cell_by_hand(tmp_path):
     write_run(study, "td3bc__hopper-ER0__s0", [85] * 5)
     write_run(study, "td3bc_pp__hopper-ER0__s0", [85] * 3, done=False)
     write_run(study, "td3bc__hopper-ER4__s0", [85] * 5)  # not a cell of the paper's table: no row
+    write_run(study, "td3bc__walker2d-ER1__s0", [], done=False)  # started, not evaluated yet
     md, _, _ = RR.build_report(str(study), final_evals=3, plots=False, expert_levels={"hopper": 84.7})
     rows = section_rows(md, "The paper's two claims")
     verdict = {k: v[-1] for k, v in rows.items()}
@@ -514,6 +515,8 @@ def test_the_papers_two_claims_cell_by_cell_by_hand(tmp_path):
     assert verdict[("hopper", "EM")] == "both hold; TD3BC++ 10.0 points below TD3+BC — *open: seeds 1–2*"
     assert verdict[("hopper", "Expert")] == "pending (a run is unfinished)"
     assert ("hopper", "ER4") not in rows
+    assert rows[("walker2d", "ER1")][3:5] == ["(running)", "—"]
+    assert rows[("walker2d", "ER1")][-1] == "pending (a run is unfinished)"
     assert rows[("hopper", "ER3")][:6] == ["1 · 6k / 1 · 6k", "112.1 ± 0.2", "112.2 ± 0.2", "20.0 ± 0.0 (fails)",
                                            "85.0 ± 0.0 (holds)", "84.7"]
     assert "Open: hopper EM, hopper ER7." in md  # in Table 1 order
