@@ -829,11 +829,13 @@ def export_study(study, dest):
 
 
 def command_line(argv, folders):
-    """This command as one can type it again; folders that are every subfolder of one parent read PARENT/*."""
+    """This command as one can type it again; leading folders that are every subfolder of one parent (more
+    than 3) read PARENT/*, and the folders after them follow as given."""
     parent = os.path.dirname(os.path.normpath(folders[0]))
     subs = sorted(os.path.join(parent, n) for n in os.listdir(parent or ".") if os.path.isdir(os.path.join(parent, n)))
-    if len(folders) > 3 and sorted(os.path.normpath(f) for f in folders) == subs and argv[:len(folders)] == folders:
-        return " ".join(["python", "benchmarks/report.py", shlex.quote(parent) + "/*", *map(shlex.quote, argv[len(folders):])])
+    n = len(subs)
+    if n > 3 and argv[:n] == folders[:n] and sorted(os.path.normpath(f) for f in folders[:n]) == subs:
+        return " ".join(["python", "benchmarks/report.py", shlex.quote(parent) + "/*", *map(shlex.quote, argv[n:])])
     return shlex.join(["python", "benchmarks/report.py", *argv])
 
 

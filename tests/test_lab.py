@@ -220,3 +220,35 @@ def test_the_pages_exercise_numbers_are_the_committed_runs():
         assert len(s) == 20
         assert cells == [f"{sum(s[-4:]) / 4:.1f}", f"{sum(s[10:20]) / 10:.1f}", f"{sum(x < 10 for x in s[10:20])} of 10",
                          f"{max(column(run, 'diag/grad_norm_policy_nonexpert')):.2f}"], (name, seed)
+
+
+# The controlled comparison of docs/results/table1/README.md: the lab's Part 1 at the same scale, with the
+# random half replaced by the bundled medium policy's rollouts (which difference of the data
+# makes TD3+BC fail where the paper's holds).
+CONTROLLED = os.path.join(ROOT, "docs", "results", "table1", "README.md")
+HALVES = {"uniform random (the lab's Part 1)": ("lab", "td3bc", "data/hopper-ER5-50k.npz"),
+          "the medium policy's rollouts": (os.path.join("table1", "controlled"), "medium50__td3bc",
+                                           "data/hopper-medium50-50k.npz")}
+
+
+def test_the_controlled_comparison_is_the_committed_runs():
+    """Each row recomputed from its committed progress.csv; each run's config.json is Part 1's but for the
+    dataset (and the variant's two flags)."""
+    text = open(CONTROLLED).read().split("<!-- controlled table -->", 1)[1].split("\n\n", 1)[0]
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.strip().splitlines()[2:]]
+    assert {r[0] for r in rows} == set(HALVES) and {r[1] for r in rows} == {"TD3+BC", "TD3BC++"}
+    for half, variant, seed, *cells in rows:
+        folder, prefix, dataset = HALVES[half]
+        name = f"{prefix}{'_pp' if variant == 'TD3BC++' else ''}__s{seed}"
+        run = os.path.join(ROOT, "docs", "results", folder, name)
+        with open(os.path.join(run, "config.json")) as f:
+            config = json.load(f)
+        expected = {"dataset": dataset, "total_updates": 20000, "eval_every": 1000, "eval_episodes": 10,
+                    "seed": int(seed), "gp_lambda": 1.0 if variant == "TD3BC++" else 0.0, "cr": variant == "TD3BC++",
+                    "gp_actions": "random", "alpha": 2.5, "batch_size": 256}
+        assert {k: config[k] for k in expected} == expected, (half, variant, seed)
+        s = column(run, "eval/normalized_score")
+        assert len(s) == 20
+        assert cells == [f"{sum(s[-4:]) / 4:.1f}", f"{sum(s[10:20]) / 10:.1f}", f"{sum(x < 10 for x in s[10:20])} of 10",
+                         f"{sum(20 <= x < 50 for x in s[10:20])} of 10",
+                         f"{max(column(run, 'diag/grad_norm_policy_nonexpert')):.2f}"], (half, variant, seed)
