@@ -594,7 +594,7 @@ def pair_verdict(b, p, level):
     return text, opened
 
 
-def whole_table(rows, cells, experts, levels, label):
+def whole_table(rows, cells, experts, levels):
     """The markdown of the section on the paper's two claims, one row per Table 1 cell with TD3+BC or TD3BC++."""
     body, opened = [], []
     for t, s in rows:
@@ -719,7 +719,7 @@ def build_report(folders, final_evals=None, md_path=None, plot_dir=None, expert_
         ups = max(r.updates for c in cells[row].values() for r in c.runs)
         md.append(f"- **{row[0]} {label(row[1])}** (updates reached: up to {fmt_steps(ups)}): "
                   + (" ".join(facts) or f"{DASH} (neither TD3+BC/TD3BC++ nor BEAR-QL/BEAR++ evaluated)"))
-    claims = whole_table(rows, cells, experts, expert_levels or {}, label)
+    claims = whole_table(rows, cells, experts, expert_levels or {})
     md += ["", *claims] if claims else []
     pngs = []
     if beyond:
