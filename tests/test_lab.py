@@ -223,12 +223,14 @@ def test_the_pages_exercise_numbers_are_the_committed_runs():
 
 
 # The controlled comparison of docs/results/table1/README.md: the lab's Part 1 at the same scale, with the
-# random half replaced by the bundled medium policy's rollouts (which difference of the data
-# makes TD3+BC fail where the paper's holds).
+# random half replaced by the bundled medium policy's rollouts, and the same expert rows with a fifth as much
+# medium data (which difference of the data makes TD3+BC fail where the paper's holds).
 CONTROLLED = os.path.join(ROOT, "docs", "results", "table1", "README.md")
 HALVES = {"uniform random (the lab's Part 1)": ("lab", "td3bc", "data/hopper-ER5-50k.npz"),
           "the medium policy's rollouts": (os.path.join("table1", "controlled"), "medium50__td3bc",
-                                           "data/hopper-medium50-50k.npz")}
+                                           "data/hopper-medium50-50k.npz"),
+          "a fifth as much medium data (20 %)": (os.path.join("table1", "controlled"), "medium20__td3bc",
+                                                 "data/hopper-medium20-31k.npz")}
 
 
 def test_the_controlled_comparison_is_the_committed_runs():
