@@ -226,11 +226,12 @@ def test_the_pages_exercise_numbers_are_the_committed_runs():
 # random half replaced by the bundled medium policy's rollouts, and the same expert rows with a fifth as much
 # medium data (which difference of the data makes TD3+BC fail where the paper's holds).
 CONTROLLED = os.path.join(ROOT, "docs", "results", "table1", "README.md")
-HALVES = {"uniform random (the lab's Part 1)": ("lab", "td3bc", "data/hopper-ER5-50k.npz"),
-          "the medium policy's rollouts": (os.path.join("table1", "controlled"), "medium50__td3bc",
-                                           "data/hopper-medium50-50k.npz"),
-          "a fifth as much medium data (20 %)": (os.path.join("table1", "controlled"), "medium20__td3bc",
-                                                 "data/hopper-medium20-31k.npz")}
+NON_EXPERT_PARTS = {
+    "uniform random (the lab's Part 1)": ("lab", "td3bc", "data/hopper-ER5-50k.npz"),
+    "the medium policy's rollouts": (os.path.join("table1", "controlled"), "medium50__td3bc",
+                                     "data/hopper-medium50-50k.npz"),
+    "a fifth as much medium data (20 %)": (os.path.join("table1", "controlled"), "medium20__td3bc",
+                                           "data/hopper-medium20-31k.npz")}
 
 
 def test_the_controlled_comparison_is_the_committed_runs():
@@ -238,9 +239,9 @@ def test_the_controlled_comparison_is_the_committed_runs():
     dataset (and the variant's two flags)."""
     text = open(CONTROLLED).read().split("<!-- controlled table -->", 1)[1].split("\n\n", 1)[0]
     rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.strip().splitlines()[2:]]
-    assert {r[0] for r in rows} == set(HALVES) and {r[1] for r in rows} == {"TD3+BC", "TD3BC++"}
-    for half, variant, seed, *cells in rows:
-        folder, prefix, dataset = HALVES[half]
+    assert {r[0] for r in rows} == set(NON_EXPERT_PARTS) and {r[1] for r in rows} == {"TD3+BC", "TD3BC++"}
+    for part, variant, seed, *cells in rows:
+        folder, prefix, dataset = NON_EXPERT_PARTS[part]
         name = f"{prefix}{'_pp' if variant == 'TD3BC++' else ''}__s{seed}"
         run = os.path.join(ROOT, "docs", "results", folder, name)
         with open(os.path.join(run, "config.json")) as f:
@@ -248,9 +249,9 @@ def test_the_controlled_comparison_is_the_committed_runs():
         expected = {"dataset": dataset, "total_updates": 20000, "eval_every": 1000, "eval_episodes": 10,
                     "seed": int(seed), "gp_lambda": 1.0 if variant == "TD3BC++" else 0.0, "cr": variant == "TD3BC++",
                     "gp_actions": "random", "alpha": 2.5, "batch_size": 256}
-        assert {k: config[k] for k in expected} == expected, (half, variant, seed)
+        assert {k: config[k] for k in expected} == expected, (part, variant, seed)
         s = column(run, "eval/normalized_score")
         assert len(s) == 20
         assert cells == [f"{sum(s[-4:]) / 4:.1f}", f"{sum(s[10:20]) / 10:.1f}", f"{sum(x < 10 for x in s[10:20])} of 10",
                          f"{sum(20 <= x < 50 for x in s[10:20])} of 10",
-                         f"{max(column(run, 'diag/grad_norm_policy_nonexpert')):.2f}"], (half, variant, seed)
+                         f"{max(column(run, 'diag/grad_norm_policy_nonexpert')):.2f}"], (part, variant, seed)
