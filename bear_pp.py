@@ -358,9 +358,10 @@ def lagrange_step(log_alpha, opt_alpha, constraint, epsilon):
 def update(it, batch, nets, opts, log_alpha, args, max_action):
     """One BEAR++ training step (it counts from 1); returns this step's metrics as tensors (no host
     synchronisation). Order (rlkit): the VAE steps first; the critic, actor and Lagrange losses are
-    then built on the same pre-update critic and actor, and all backward passes run before any of
-    their optimiser steps (rlkit's own code steps the critics before the actor's backward, which
-    current PyTorch rejects; d3rlpy updates the actor after the critic)."""
+    then built on the same pre-update critic and actor; the critic and actor backward passes both run
+    before either optimiser steps, and the Lagrange step then uses the detached constraint of that same
+    pass (rlkit's own code steps the critics before the actor's backward, which current PyTorch
+    rejects; d3rlpy updates the actor after the critic)."""
     actor, critic, critic_t, vae = nets["actor"], nets["critic"], nets["critic_t"], nets["vae"]
     s, a, r, s2, not_done = batch
     # Behaviour model beta: the VAE, trained first on the same batch (rlkit)
