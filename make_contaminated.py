@@ -798,14 +798,18 @@ def stats_table(meta):
 
 
 START_STEPS = 10  # "the start": an episode's first 10 transitions
+DISCOUNT = 0.99  # TD3+BC's and BEAR's gamma: --describe's value of an episode at its first state
 
 
 def describe(path):
     """What a dataset file holds, as text: per part (expert / non-expert rows) the transitions, episodes,
     mean episode length, mean normalised return of its complete episodes (ended by a terminal, or as long
-    as the part's longest), the action std (mean over dimensions) and mean ||a||^2; then the expert's share
-    of the transitions at the episodes' first START_STEPS steps: every evaluation starts there, and a part
-    whose episodes are short (uniform random actions end a hopper episode in ~22 steps) owns the start."""
+    as the part's longest), the action std (mean over dimensions), mean ||a||^2, and the mean discounted
+    return sum_t DISCOUNT^t r_t of its episodes from their first step (what a critic learns at the start
+    pose: a part that falls late, past ~1 / (1 - DISCOUNT) steps, can look as good there as the expert);
+    then the expert's share of the transitions at the episodes' first START_STEPS steps: every
+    evaluation starts there, and a part whose episodes are short (uniform random actions end a hopper
+    episode in ~22 steps) owns the start."""
     data, _, _, _ = read_npz(path)
     meta = json.loads(str(np.load(path, allow_pickle=False)["metadata"]))
     data = check_dataset(data, path, labels=True)
@@ -815,11 +819,12 @@ def describe(path):
     length = np.diff(np.concatenate([first, [len(ends)]]))
     step = np.arange(len(ends)) - np.repeat(first, length)  # each row's step within its episode
     returns = np.add.reduceat(data["rewards"].astype(np.float64), first)
+    discounted = np.add.reduceat(data["rewards"].astype(np.float64) * DISCOUNT ** step, first)
     lo, hi = meta.get("ref_min_score"), meta.get("ref_max_score")
     lines = [f"{path}: {meta.get('task') or meta.get('env_id')} ({meta.get('env_id')}), {meta.get('setting')}, "
              f"{n_rows(data):,} transitions",
              f"{'part':<11} {'transitions':>12} {'episodes':>9} {'mean length':>12} {'return (norm.)':>15} "
-             f"{'action std':>11} {'mean |a|^2':>11}"]
+             f"{'action std':>11} {'mean |a|^2':>11} {f'value at start (gamma {DISCOUNT})':>27}"]
     for name, rows in (("expert", data["is_expert"]), ("non-expert", ~data["is_expert"])):
         if not rows.any():
             continue
@@ -829,7 +834,8 @@ def describe(path):
         norm = f"{100 * (ret.mean() - lo) / (hi - lo):.1f}" if len(ret) and lo is not None else "—"
         act = data["actions"][rows]
         lines.append(f"{name:<11} {int(rows.sum()):>12,} {int(ep.sum()):>9,} {length[ep].mean():>12.1f} {norm:>15} "
-                     f"{act.std(axis=0).mean():>11.3f} {(act.astype(np.float64) ** 2).sum(1).mean():>11.3f}")
+                     f"{act.std(axis=0).mean():>11.3f} {(act.astype(np.float64) ** 2).sum(1).mean():>11.3f} "
+                     f"{discounted[ep].mean():>27.1f}")
     start = step < START_STEPS
     lines.append(f"expert share of the transitions at episode steps 0-{START_STEPS - 1}: "
                  f"{100 * data['is_expert'][start].mean():.1f} % (of {int(start.sum()):,})")

@@ -763,7 +763,9 @@ def test_written_files_take_the_users_umask(tmp_path, umask):
 def test_describe_counts_each_part_and_who_owns_the_episode_starts(tmp_path, capsys):
     """--describe by hand: expert episodes of 12 (cut) and 8 (terminal) steps, then three 3-step terminal
     episodes of the other part; rewards 1 per step, reference scores 0..100, so returns normalise to themselves.
-    At episode steps 0-9: 10 + 8 expert rows and 3 * 3 others, so the expert's share is 18 / 27."""
+    At episode steps 0-9: 10 + 8 expert rows and 3 * 3 others, so the expert's share is 18 / 27. The value at
+    the start is each episode's discounted return (gamma 0.99) from its first row: it would fail if gamma
+    were raised to the row's index in the file rather than its step in the episode, or the sum ran across episodes."""
     n_exp, lengths = 20, [12, 8, 3, 3, 3]
     n = sum(lengths)
     term, tout = np.zeros(n, bool), np.zeros(n, bool)
@@ -782,8 +784,11 @@ def test_describe_counts_each_part_and_who_owns_the_episode_starts(tmp_path, cap
     assert mc.main(["--describe", str(path)]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0] == f"{path}: hopper (Hopper-v5), expert-random-29, 29 transitions"
-    assert out[2].split() == ["expert", "20", "2", "10.0", "10.0", f"{0.25 / 3:.3f}", f"{0.125:.3f}"]
-    assert out[3].split() == ["non-expert", "9", "3", "3.0", "3.0", "0.000", "2.000"]
+    # value at start: sum_{t < L} 0.99^t = (1 - 0.99^L) / 0.01 per episode, averaged over the part's episodes
+    v = {L: (1 - 0.99 ** L) / 0.01 for L in (12, 8, 3)}
+    assert out[2].split() == ["expert", "20", "2", "10.0", "10.0", f"{0.25 / 3:.3f}", f"{0.125:.3f}",
+                              f"{(v[12] + v[8]) / 2:.1f}"]
+    assert out[3].split() == ["non-expert", "9", "3", "3.0", "3.0", "0.000", "2.000", f"{v[3]:.1f}"]
     assert out[4] == f"expert share of the transitions at episode steps 0-9: {100 * 18 / 27:.1f} % (of 27)"
     assert mc.main(["--describe", str(tmp_path / "missing.npz")]) == 2  # one line, no traceback
     assert mc.main(["--paper", "hopper", "ER3", "--local"]) == 2  # a build still needs --out
