@@ -31,7 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# `--preset paper` by task: the MMD kernel and width sigma, and lambda_GP (paper Table 6). Kernels
+# `--preset paper` by task: the MMD kernel and width sigma, and lambda_GP (paper Table 7). Kernels
 # and sigma = 20 for MuJoCo: the d4rl_evaluations BEAR README; the paper says "Gaussian kernel" for
 # Adroit and gives no sigma, so Adroit takes the launcher's default, gaussian with sigma = 50
 # (bear_hdf5_d4rl.py). docs/bear.md gives the sources.
@@ -90,7 +90,7 @@ def parse_args(argv=None):
                    help="network initialisation: rlkit's (the paper's BEAR-QL) or PyTorch's default")
     g = p.add_argument_group("BEAR++ (Gao et al. 2022)")
     g.add_argument("--gp-lambda", type=float, default=None,
-                   help="lambda_GP of Eq. 10; 0 = no GP; unset: 1, or Table 6 with --preset paper")
+                   help="lambda_GP of Eq. 10; 0 = no GP; unset: 1, or Table 7 with --preset paper")
     g.add_argument("--gp-k", type=float, default=1.0, help="gradient-norm threshold k of Eq. 10")
     g.add_argument("--gp-every", type=int, default=5, help="GP every N critic updates (paper: N = 5)")
     g.add_argument("--gp-repeats", type=int, default=16, help="batch states repeated N times for GP")

@@ -446,6 +446,8 @@ def load_source(spec, role, size, seed, task, args, same_env_as=None):
     env_id = env_id or (TASKS[task].env_id if task else None)
     check_env(env_id)
     data = check_dataset(data, spec, labels=scheme == "npz" or "is_expert" in data)
+    if scheme == "npz":  # a file of this format, maybe hand-made: its trajectory flags are checked too
+        check_trajectories(data, spec)
     if file is not None:
         info["sha256"] = sha256(file)
     info.update(extra, available=n_rows(data))
@@ -743,6 +745,24 @@ def check_dataset(arrays, where, labels=True):
         if not np.all(np.isfinite(data[k])):
             raise UsageError(f"{where}: '{k}' holds non-finite values (NaN or inf); clean the data first")
     return data
+
+
+def check_trajectories(data, where):
+    """The trajectory semantics of the format (docs/datasets.md): no row both terminal and cut, the last row
+    ends its trajectory, and where a row ends nothing the next row starts from its next observation."""
+    term, tout = data["terminals"], data["timeouts"]
+    both = np.flatnonzero(term & tout)
+    if len(both):
+        raise UsageError(f"{where}: row {both[0]} is both terminal and timeout; keep one (terminals: the episode "
+                         "ended, timeouts: it was cut)")
+    if not (term[-1] or tout[-1]):
+        raise UsageError(f"{where}: the last row ends no trajectory; set terminals[-1] (it ended) or "
+                         "timeouts[-1] (it was cut)")
+    ends = term | tout
+    gap = np.flatnonzero(~ends[:-1] & np.any(data["observations"][1:] != data["next_observations"][:-1], axis=1))
+    if len(gap):
+        raise UsageError(f"{where}: row {gap[0]} ends no trajectory, but row {gap[0] + 1} does not start from its "
+                         "next_observations; set terminals or timeouts on each trajectory's last row")
 
 
 def write_dataset(path, data, meta):

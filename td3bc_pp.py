@@ -31,7 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# Paper Table 6 (alpha, lambda_GP) by task, used by `--preset paper`.
+# Paper Table 7 (alpha, lambda_GP) by task, used by `--preset paper`.
 PAPER_PRESETS = {"walker2d": (2.5, 1.0), "hopper": (2.5, 1.0), "halfcheetah": (2.5, 1.0),
                  "door": (0.5, 1.0), "hammer": (0.2, 1.0), "pen": (0.5, 1.0), "relocate": (0.02, 0.1)}
 
@@ -70,11 +70,11 @@ def parse_args(argv=None):
     g.add_argument("--noise-clip", type=float, default=0.5, help="x max_action")
     g.add_argument("--policy-freq", type=int, default=2, help="actor and target update every N critic steps")
     g.add_argument("--alpha", type=float, default=None,
-                   help="Eq. 4 alpha; 0 = entire BC; unset: 2.5, or Table 6 with --preset paper")
+                   help="Eq. 4 alpha; 0 = entire BC; unset: 2.5, or Table 7 with --preset paper")
     g.add_argument("--normalize-states", action=argparse.BooleanOptionalAction, default=True)
     g = p.add_argument_group("TD3BC++ (Gao et al. 2022)")
     g.add_argument("--gp-lambda", type=float, default=None,
-                   help="lambda_GP of Eq. 10; 0 = no GP; unset: 1, or Table 6 with --preset paper")
+                   help="lambda_GP of Eq. 10; 0 = no GP; unset: 1, or Table 7 with --preset paper")
     g.add_argument("--gp-k", type=float, default=1.0, help="gradient-norm threshold k of Eq. 10")
     g.add_argument("--gp-every", type=int, default=5, help="GP every N critic updates (paper: N = 5)")
     g.add_argument("--gp-repeats", type=int, default=16, help="batch states repeated N times for GP")
@@ -86,7 +86,7 @@ def parse_args(argv=None):
     g.add_argument("--cr", action=argparse.BooleanOptionalAction, default=True,
                    help="critic-weighted constraint relaxation of the BC term (Eq. 14)")
     g.add_argument("--preset", type=str, default="none", choices=["none", "paper"],
-                   help="paper: alpha and lambda_GP from paper Table 6 by task; explicit flags win")
+                   help="paper: alpha and lambda_GP from paper Table 7 by task; explicit flags win")
     g = p.add_argument_group("evaluation and logging")
     g.add_argument("--eval-every", type=int, default=5000)
     g.add_argument("--eval-episodes", type=int, default=10)
@@ -98,7 +98,7 @@ def parse_args(argv=None):
 
 
 def resolve_preset(args, env_id):
-    """--preset paper fills alpha and lambda_GP from Table 6 unless given explicitly."""
+    """--preset paper fills alpha and lambda_GP from Table 7 unless given explicitly."""
     alpha, gp_lambda = 2.5, 1.0
     if args.preset == "paper":
         if task_of(env_id) not in PAPER_PRESETS:

@@ -608,7 +608,7 @@ def parse_args(argv=None):
     p.add_argument("--gp-closed-form", action=argparse.BooleanOptionalAction, default=True,
                    help="the trainers' closed-form GP (their default); --no-gp-closed-form passes --no-gp-closed-form "
                         "(double backward: the same GP, slower)")
-    p.add_argument("--preset", type=str, default=None, choices=["paper"], help="pass --preset paper (Table 6)")
+    p.add_argument("--preset", type=str, default=None, choices=["paper"], help="pass --preset paper (Table 7)")
     p.add_argument("--device", type=str, default=None, choices=["auto", "cpu", "cuda"], help="pass --device")
     p.add_argument("--extra", action="append", default=[], metavar="FLAGS",
                    help="flags for every training command, one quoted string: --extra='--batch-size 128'")

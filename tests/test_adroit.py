@@ -73,7 +73,7 @@ def test_td3bc_pp_on_door(door_dataset, tmp_path):
     assert rc == 0, log
     assert len(finite_rows(tmp_path / "td3" / "progress.csv")) == 1
     config = json.loads((tmp_path / "td3" / "config.json").read_text())
-    assert config["env_id"] == ENV_ID and config["alpha"] == 0.5  # Table 6: door alpha 0.5
+    assert config["env_id"] == ENV_ID and config["alpha"] == 0.5  # Table 7: door alpha 0.5
 
 
 def test_bear_pp_on_door(door_dataset, tmp_path):

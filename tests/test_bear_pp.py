@@ -398,7 +398,7 @@ def test_evaluate_picks_the_highest_q1_sample():
 ])
 def test_preset_paper_kernel_sigma_and_gp_lambda(flags, env_id, expected):
     """MuJoCo: the d4rl_evaluations BEAR README (laplacian hopper/walker2d, gaussian halfcheetah, sigma 20);
-    Adroit: the launcher's default (gaussian, sigma 50); Table 6 lambda_GP; explicit flags win."""
+    Adroit: the launcher's default (gaussian, sigma 50); Table 7 lambda_GP; explicit flags win."""
     args = bear_pp.parse_args(flags)
     bear_pp.resolve_preset(args, env_id)
     assert (args.kernel, args.mmd_sigma, args.gp_lambda) == expected

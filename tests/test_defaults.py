@@ -1,5 +1,5 @@
 """The defaults tables of docs/td3bc_pp.md and docs/bear.md are the specification of every flag's
-default and its source (paper Table 6 and text, sfujim/TD3_BC, rlkit in rail-berkeley/d4rl_evaluations,
+default and its source (paper Table 7 and text, sfujim/TD3_BC, rlkit in rail-berkeley/d4rl_evaluations,
 glorgao/TD3BCpp). These tests read the tables and compare them with what a run started with no flags
 records in config.json (after the preset and --total-updates are resolved), so a default cannot change
 in a script without its table, or in a table without its script."""
@@ -118,7 +118,7 @@ def preset_table(doc):
 
 
 def test_td3bc_preset_paper_is_table_6():
-    """Pins --preset paper's alpha and lambda_GP to paper Table 6 (docs/td3bc_pp.md)."""
+    """Pins --preset paper's alpha and lambda_GP to paper Table 7 (docs/td3bc_pp.md)."""
     tasks, rows = preset_table(DOCS[T])
     assert set(tasks) == set(T.PAPER_PRESETS)
     for i, task in enumerate(tasks):

@@ -661,6 +661,34 @@ def test_bad_input_cli(tmp_path, outdir):
     assert out.read_bytes() == before
 
 
+def test_npz_source_keeps_the_trajectory_semantics(tmp_path, outdir, capsys):
+    """docs/datasets.md's format: a row that ends nothing is followed by its next observation, no row is both
+    terminal and cut, and the last row ends a trajectory. A hand-made file that breaks one of them (here two
+    trajectories concatenated without a flag between them) is refused in one line, naming the row; with the
+    flag set it converts."""
+    n, rng = 30, np.random.default_rng(5)
+    first, second = rng.normal(size=(16, 17)).astype(np.float32), rng.normal(size=(16, 17)).astype(np.float32)
+    obs, nxt = np.concatenate([first[:-1], second[:-1]]), np.concatenate([first[1:], second[1:]])
+    meta = np.array(json.dumps({"format": "contaminated-v1", "env_id": "Walker2d-v5"}))
+
+    def write(name, term_rows, tout_rows):
+        term, tout = np.zeros(n, bool), np.zeros(n, bool)
+        term[term_rows], tout[tout_rows] = True, True
+        np.savez_compressed(tmp_path / name, observations=obs, actions=rng.uniform(-1, 1, (n, 6)).astype(np.float32),
+                            rewards=np.ones(n, np.float32), next_observations=nxt, terminals=term, timeouts=tout,
+                            is_expert=np.ones(n, bool), metadata=meta)
+        return f"npz:{tmp_path / name}"
+
+    for src, message in ((write("unflagged.npz", [29], []), "row 14 ends no trajectory"),
+                         (write("both.npz", [14, 29], [14]), "row 14 is both terminal and timeout"),
+                         (write("open_end.npz", [14], []), "the last row ends no trajectory")):
+        rc, _, err = mc_main(capsys, "--expert", src, "--ratio", 0, "--out", outdir / "x.npz")
+        assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (outdir / "x.npz").exists()
+    rc, _, err = mc_main(capsys, "--expert", write("good.npz", [29], [14]), "--ratio", 0, "--out", outdir / "x.npz")
+    assert rc == 0, err
+
+
 def test_bad_input_in_process(tmp_path, outdir, capsys):
     hop = mc_d4rl_file(tmp_path / "hopper_expert.hdf5", [1000], timeouts=False)
     walker = mc_d4rl_file(tmp_path / "walker2d_random.hdf5", [1000], task="walker2d")
