@@ -825,8 +825,9 @@ def describe(path):
     """What a dataset file holds, as text: per part (expert / non-expert rows) the transitions, episodes,
     mean episode length, mean normalised return of its complete episodes (ended by a terminal, or as long
     as the part's longest), the action std (mean over dimensions), mean ||a||^2, and the mean discounted
-    return sum_t DISCOUNT^t r_t of its episodes from their first step (what a critic learns at the start
-    pose: a part that falls late, past ~1 / (1 - DISCOUNT) steps, can look as good there as the expert);
+    return sum_t DISCOUNT^t r_t of its episodes from their first step (the value of following that part's
+    behaviour from the start pose: a part that falls late, past ~1 / (1 - DISCOUNT) steps, is worth almost
+    the expert's there);
     then the expert's share of the transitions at the episodes' first START_STEPS steps: every
     evaluation starts there, and a part whose episodes are short (uniform random actions end a hopper
     episode in ~22 steps) owns the start."""
