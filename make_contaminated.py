@@ -101,6 +101,9 @@ def parse_args(argv=None):
     p.add_argument("--describe", type=str, default=None, metavar="FILE",
                    help="print what a dataset file holds (per part: episodes, returns, action spread; the expert's "
                         "share of the episodes' first steps) and build nothing")
+    p.add_argument("--discount", type=float, default=DISCOUNT,
+                   help="with --describe: the gamma of each part's value at the start (default %(default)s, the "
+                        "trainers' discount)")
     p.add_argument("--force", action=argparse.BooleanOptionalAction, default=False,
                    help="overwrite --out if it exists")
     p.add_argument("--seed", type=int, default=0, help="seed of random:/policy: rollouts (default %(default)s)")
@@ -818,15 +821,15 @@ def stats_table(meta):
 
 
 START_STEPS = 10  # "the start": an episode's first 10 transitions
-DISCOUNT = 0.99  # TD3+BC's and BEAR's gamma: --describe's value of an episode at its first state
+DISCOUNT = 0.99  # TD3+BC's and BEAR's gamma: --describe's default for the value of an episode at its first state
 
 
-def describe(path):
+def describe(path, discount=DISCOUNT):
     """What a dataset file holds, as text: per part (expert / non-expert rows) the transitions, episodes,
     mean episode length, mean normalised return of its complete episodes (ended by a terminal, or as long
     as the part's longest), the action std (mean over dimensions), mean ||a||^2, and the mean discounted
-    return sum_t DISCOUNT^t r_t of its episodes from their first step (the value of following that part's
-    behaviour from the start pose: a part that falls late, past ~1 / (1 - DISCOUNT) steps, is worth almost
+    return sum_t discount^t r_t of its episodes from their first step (the value of following that part's
+    behaviour from the start pose: a part that falls late, past ~1 / (1 - discount) steps, is worth almost
     the expert's there);
     then the expert's share of the transitions at the episodes' first START_STEPS steps: every
     evaluation starts there, and a part whose episodes are short (uniform random actions end a hopper
@@ -840,12 +843,12 @@ def describe(path):
     length = np.diff(np.concatenate([first, [len(ends)]]))
     step = np.arange(len(ends)) - np.repeat(first, length)  # each row's step within its episode
     returns = np.add.reduceat(data["rewards"].astype(np.float64), first)
-    discounted = np.add.reduceat(data["rewards"].astype(np.float64) * DISCOUNT ** step, first)
+    discounted = np.add.reduceat(data["rewards"].astype(np.float64) * discount ** step, first)
     lo, hi = meta.get("ref_min_score"), meta.get("ref_max_score")
     lines = [f"{path}: {meta.get('task') or meta.get('env_id')} ({meta.get('env_id')}), {meta.get('setting')}, "
              f"{n_rows(data):,} transitions",
              f"{'part':<11} {'transitions':>12} {'episodes':>9} {'mean length':>12} {'return (norm.)':>15} "
-             f"{'action std':>11} {'mean |a|^2':>11} {f'value at start (gamma {DISCOUNT})':>27}"]
+             f"{'action std':>11} {'mean |a|^2':>11} {f'value at start (gamma {discount:g})':>27}"]
     for name, rows in (("expert", data["is_expert"]), ("non-expert", ~data["is_expert"])):
         if not rows.any():
             continue
@@ -922,7 +925,9 @@ def main(argv=None):
     try:
         args = parse_args(argv)
         if args.describe:
-            print(describe(args.describe))
+            if not 0 < args.discount <= 1:
+                raise UsageError(f"--discount {args.discount} is not a gamma in (0, 1]; pass e.g. --discount 0.99")
+            print(describe(args.describe, args.discount))
             return 0
         if not args.out:
             raise UsageError("no --out given; pass --out FILE.npz (or --describe FILE to read one)")

@@ -818,5 +818,10 @@ def test_describe_counts_each_part_and_who_owns_the_episode_starts(tmp_path, cap
                               f"{(v[12] + v[8]) / 2:.1f}"]
     assert out[3].split() == ["non-expert", "9", "3", "3.0", "3.0", "0.000", "2.000", f"{v[3]:.1f}"]
     assert out[4] == f"expert share of the transitions at episode steps 0-9: {100 * 18 / 27:.1f} % (of 27)"
+    assert mc.main(["--describe", str(path), "--discount", "0.5"]) == 0  # sum_{t < L} 0.5^t = 2 - 0.5^(L - 1)
+    out = capsys.readouterr().out.splitlines()
+    assert "value at start (gamma 0.5)" in out[1]
+    assert out[2].split()[-1] == f"{(2 - 0.5 ** 11 + 2 - 0.5 ** 7) / 2:.1f}" and out[3].split()[-1] == "1.8"
+    assert mc.main(["--describe", str(path), "--discount", "1.5"]) == 2
     assert mc.main(["--describe", str(tmp_path / "missing.npz")]) == 2  # one line, no traceback
     assert mc.main(["--paper", "hopper", "ER3", "--local"]) == 2  # a build still needs --out
