@@ -224,19 +224,22 @@ def test_the_pages_exercise_numbers_are_the_committed_runs():
 
 # The controlled comparison of docs/results/table1/README.md: the lab's Part 1 at the same scale, with the
 # random half replaced by the bundled medium policy's rollouts, and the same expert rows with a fifth as much
-# medium data (which difference of the data makes TD3+BC fail where the paper's holds).
+# medium data (which difference of the data makes TD3+BC fail where the paper's holds), and the medium file
+# with only gamma changed (the test of the value-at-start reading).
 CONTROLLED = os.path.join(ROOT, "docs", "results", "table1", "README.md")
 NON_EXPERT_PARTS = {
     "uniform random (the lab's Part 1)": ("lab", "td3bc", "data/hopper-ER5-50k.npz"),
     "the medium policy's rollouts": (os.path.join("table1", "controlled"), "medium50__td3bc",
                                      "data/hopper-medium50-50k.npz"),
     "a fifth as much medium data (20 %)": (os.path.join("table1", "controlled"), "medium20__td3bc",
-                                           "data/hopper-medium20-31k.npz")}
+                                           "data/hopper-medium20-31k.npz"),
+    "the medium policy's rollouts, γ = 0.998": (os.path.join("table1", "controlled"), "medium50_g998__td3bc",
+                                                "data/hopper-medium50-50k.npz")}
 
 
 def test_the_controlled_comparison_is_the_committed_runs():
     """Each row recomputed from its committed progress.csv; each run's config.json is Part 1's but for the
-    dataset (and the variant's two flags)."""
+    dataset (and the variant's two flags, and the discount of the gamma test's rows)."""
     text = open(CONTROLLED).read().split("<!-- controlled table -->", 1)[1].split("\n\n", 1)[0]
     rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.strip().splitlines()[2:]]
     assert {r[0] for r in rows} == set(NON_EXPERT_PARTS) and {r[1] for r in rows} == {"TD3+BC", "TD3BC++"}
@@ -248,7 +251,8 @@ def test_the_controlled_comparison_is_the_committed_runs():
             config = json.load(f)
         expected = {"dataset": dataset, "total_updates": 20000, "eval_every": 1000, "eval_episodes": 10,
                     "seed": int(seed), "gp_lambda": 1.0 if variant == "TD3BC++" else 0.0, "cr": variant == "TD3BC++",
-                    "gp_actions": "random", "alpha": 2.5, "batch_size": 256}
+                    "gp_actions": "random", "alpha": 2.5, "batch_size": 256,
+                    "discount": 0.998 if "γ = 0.998" in part else 0.99}
         assert {k: config[k] for k in expected} == expected, (part, variant, seed)
         s = column(run, "eval/normalized_score")
         assert len(s) == 20
