@@ -81,6 +81,8 @@ MEDIUM_EXPERT_SPLIT = 1_000_000
 DEFAULT_POLICY_NOISE = 0.1  # see docs/datasets.md, "Rollout noise"
 ACTION_TOLERANCE = 1e-4  # actions this far outside the action box are clipped, further out refused (as the trainers)
 SOURCE_TYPES = "d4rl:PATH, d4rl-v0:NAME, minari:ID, npz:PATH, random:ENV_ID or policy:PATH"
+START_STEPS = 10  # "the start": an episode's first 10 transitions
+DISCOUNT = 0.99  # TD3+BC's and BEAR's gamma: --describe's default for the value of an episode at its first state
 
 
 def parse_args(argv=None):
@@ -820,8 +822,6 @@ def stats_table(meta):
     return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, width)).rstrip() for line in (head, row))
 
 
-START_STEPS = 10  # "the start": an episode's first 10 transitions
-DISCOUNT = 0.99  # TD3+BC's and BEAR's gamma: --describe's default for the value of an episode at its first state
 
 
 def describe(path, discount=DISCOUNT):
