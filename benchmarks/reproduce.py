@@ -57,7 +57,8 @@ _ALIASES = {"+gp": "td3bc_gp", "+cr": "td3bc_cr", "gp": "td3bc_gp", "cr": "td3bc
 # Updates per second of one run (one torch thread, evaluations included, the closed-form GP), the median of
 # the finished runs in docs/results/studies/ (150k updates, walker2d and halfcheetah): a 2-core Intel Xeon
 # (AVX-512) with one or two study runs at a time beside other jobs, torch 2.13.0+cpu. BEAR from one run each.
-# report.py's "Measured speed" in docs/results.md; tests/test_repository.py checks that they agree.
+# tests/test_repository.py recomputes them from those files. docs/results.md's "Measured speed" pools the Table 1
+# grid's runs too (docs/results/table1/), which ran at about half these speeds on a later host of the same type.
 MEASURED_UPDATES_PER_S = {"bc": 128, "td3bc": 88, "td3bc_gp": 50, "td3bc_cr": 123, "td3bc_pp": 52,
                           "bear_ql": 16, "bear_pp": 13}
 MEASURED_ON = "a 2-core Intel Xeon (AVX-512), one or two runs at a time beside other jobs, one torch thread each"
