@@ -822,8 +822,6 @@ def stats_table(meta):
     return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, width)).rstrip() for line in (head, row))
 
 
-
-
 def describe(path, discount=DISCOUNT):
     """What a dataset file holds, as text: per part (expert / non-expert rows) the transitions, episodes,
     mean episode length, mean normalised return of its complete episodes (ended by a terminal, or as long
