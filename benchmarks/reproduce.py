@@ -260,14 +260,18 @@ def last_update(run_dir):
 def run_state(run_dir, updates=None):
     """'done' (skip), 'extend' (made with fewer --total-updates than `updates`: continued to it),
     'resume' (checkpoint.pt, not finished), 'restart' (stopped before its first checkpoint: cleared and
-    started again) or 'fresh'. A run made longer than asked keeps its own length (scale_warnings)."""
+    started again) or 'fresh'. A run made longer than asked keeps its own length (scale_warnings).
+    A folder whose progress.csv reached its own length is done without policy.pt too: that is how a
+    finished run is committed (config.json and progress.csv only), and such a folder is never cleared."""
     run_dir = abs_path(run_dir)
     has_ckpt = os.path.isfile(os.path.join(run_dir, "checkpoint.pt"))
-    made = saved_updates(run_dir)
+    made, last = saved_updates(run_dir), last_update(run_dir)
     if has_ckpt and updates is not None and made is not None and made < updates:
         return "extend"
+    if not has_ckpt and made is not None and last is not None and last >= made:
+        return "done"
     if os.path.isfile(os.path.join(run_dir, "policy.pt")):
-        last = last_update(run_dir)  # an extension stopped half-way still holds the shorter run's policy.pt
+        # an extension stopped half-way still holds the shorter run's policy.pt
         if not has_ckpt or made is None or last is None or last >= made:
             return "done"
     if has_ckpt:
@@ -656,7 +660,12 @@ def main(argv=None):
                           args.extra_bear, args.gp_closed_form, args.preset, args.device)
     plan = [(run, *next_command(run)) for run in runs]
     n = {k: sum(s == k for _, s, _ in plan) for k in ("fresh", "restart", "resume", "extend", "done")}
-    builds = [d for d in datasets if d.build and not os.path.isfile(abs_path(d.path))]
+    builds, wanted = [], [d for d in datasets if any(cmd and r.dataset == d.path for r, _, cmd in plan)]
+    while wanted:  # the files the runs still to go need and do not find, with the files their builds read
+        d = wanted.pop()
+        if d.build and not os.path.isfile(abs_path(d.path)) and d not in builds:
+            builds.append(d)
+            wanted += [d.needs] if d.needs else []
     print(f"study {cmd_path(out)}: {len(args.variants)} variant(s) x {len(datasets)} dataset(s) x {len(args.seeds)} "
           f"seed(s) = {len(runs)} runs ({n['done']} finished, {n['resume']} to resume, {n['extend']} to extend to "
           f"{scale.updates} updates, {n['fresh'] + n['restart']} to start); {len(builds)} dataset(s) to build; "
@@ -665,9 +674,10 @@ def main(argv=None):
     warnings = scale_warnings(plan, scale)
     if args.dry_run:
         for d in datasets:
-            print(f"dataset {d.key}: " + (f"build  {shell(d.build)}" if d in builds else f"exists {d.path}"))
+            print(f"dataset {d.key}: " + (f"build  {shell(d.build)}" if d in builds else f"exists {d.path}"
+                                          if os.path.isfile(abs_path(d.path)) else "not needed (its runs are done)"))
         for run, state, cmd in plan:
-            print(f"[{state}] {run.name}: " + (shell(cmd) if cmd else f"skip ({run.run_dir}/policy.pt exists)"))
+            print(f"[{state}] {run.name}: " + (shell(cmd) if cmd else f"skip (finished: {run.run_dir})"))
         for w in warnings:
             print(f"warning: {w}")
         return 0

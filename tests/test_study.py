@@ -161,6 +161,17 @@ def test_skip_resume_restart(tmp_path):
     assert RP.next_command(run) == ("restart", run.command)
     RP.clear_stale(run.run_dir)
     assert not os.path.exists(run.run_dir)
+    # a finished run as it is committed (config.json and progress.csv, no policy.pt): skipped, never cleared
+    os.makedirs(run.run_dir)
+    with open(os.path.join(run.run_dir, "config.json"), "w") as f:
+        json.dump({"total_updates": run.updates}, f)
+    with open(os.path.join(run.run_dir, "progress.csv"), "w") as f:
+        f.write(f"step,score\n{run.updates - 1},0.5\n")
+    assert RP.next_command(run) == ("restart", run.command)  # one row short of its length: not finished
+    with open(os.path.join(run.run_dir, "progress.csv"), "a") as f:
+        f.write(f"{run.updates},1.0\n")
+    assert RP.next_command(run) == ("done", None)
+    shutil.rmtree(run.run_dir)
     os.makedirs(run.run_dir)
     open(os.path.join(run.run_dir, "checkpoint.pt"), "w").close()
     assert RP.next_command(run) == ("resume", ["python", "td3bc_pp.py", "--resume", run.run_dir])
@@ -217,6 +228,16 @@ def test_dry_run_prints_plan_and_writes_nothing(tmp_path, capsys):
     assert f"[resume] td3bc__hopper-ER5__s1: python td3bc_pp.py --resume {s1}" in text
     assert "[done] td3bc__hopper-ER5__s2: skip" in text
     assert sorted(os.listdir(out)) == ["runs"] and not (tmp_path / "data").exists()
+    # the walker2d ER3 runs finished and committed (config.json, progress.csv): their missing file is not built
+    for seed in (0, 1, 2):
+        (out / "runs" / f"td3bc__walker2d-ER3__s{seed}").mkdir()
+        (out / "runs" / f"td3bc__walker2d-ER3__s{seed}" / "config.json").write_text('{"total_updates": 40}')
+        (out / "runs" / f"td3bc__walker2d-ER3__s{seed}" / "progress.csv").write_text("step,score\n40,1.0\n")
+    RP.main(["--dry-run", "--variants", "TD3+BC", "--seeds", "0", "1", "2", "--datasets", "walker2d:ER3",
+             "--data-dir", str(tmp_path / "data"), "--dataset-size", "777", "--updates", "40", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert "3 runs (3 finished, 0 to resume, 0 to extend to 40 updates, 0 to start); 0 dataset(s) to build" in text
+    assert "dataset walker2d-ER3: not needed" in text
 
 
 def test_bad_flags_exit_2():
