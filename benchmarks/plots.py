@@ -132,22 +132,28 @@ def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_ke
         key, cells = f"{row[0]}-{row[1]}", cells_by_row[row]
         slugs = present(cells, list(R.VARIANTS))
         if slugs:
-            fig, ax = plt.subplots(figsize=(7, 4.2))
-            for s in slugs:
-                steps, mean, lo, hi = curve(cells[s].runs, SCORE)
-                if steps:
-                    ax.plot(steps, mean, color=COLORS[s], label=f"{R.VARIANTS[s].name} ({seeds_label(len(cells[s].seeds))})")
-                    if len(cells[s].seeds) > 1:
-                        ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0)
-            if experts.get(row) is not None:
-                ax.axhline(experts[row], color="k", linestyle=":", linewidth=1, label="expert score")
+            # One panel per family (the TD3 variants with BC; BEAR-QL and BEAR++) where a row has both.
+            bear = [s for s in slugs if s.startswith("bear")]
+            panels = [f for f in ([s for s in slugs if s not in bear], bear) if f]
+            fig, axes = plt.subplots(1, len(panels), figsize=(7 * len(panels), 4.2), squeeze=False, sharey=True)
             several = [len(cells[s].seeds) > 1 for s in slugs]
             title, caption = (("one seed each", "normalised score per evaluation; one seed each") if not any(several) else
                               ("mean over seeds, min–max shaded", "normalised score per evaluation; line: mean over "
                                "seeds, band: min–max over seeds" + ("" if all(several) else " (none for one seed)")))
-            ax.set(ylabel="normalised score", title=f"{row[0]} {row[1]}: {title}")
-            _updates_axis(ax, FuncFormatter)
-            ax.legend(fontsize=8)
+            for ax, panel in zip(axes[0], panels):
+                for s in panel:
+                    steps, mean, lo, hi = curve(cells[s].runs, SCORE)
+                    if steps:
+                        ax.plot(steps, mean, color=COLORS[s],
+                                label=f"{R.VARIANTS[s].name} ({seeds_label(len(cells[s].seeds))})")
+                        if len(cells[s].seeds) > 1:
+                            ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0)
+                if experts.get(row) is not None:
+                    ax.axhline(experts[row], color="k", linestyle=":", linewidth=1, label="expert score")
+                which = ("" if len(panels) == 1 else ", BEAR-QL and BEAR++" if panel is bear else ", the TD3 variants")
+                ax.set(ylabel="normalised score", title=f"{row[0]} {row[1]}{which}: {title}")
+                _updates_axis(ax, FuncFormatter)
+                ax.legend(fontsize=8)
             save(fig, f"curves_{key}.png", f"Learning curves, {row[0]} {row[1]}", caption)
         metrics_figure([f for f in (present(cells, ["td3bc", "td3bc_gp", "td3bc_cr", "td3bc_pp"]),
                                     present(cells, ["bear_ql", "bear_pp"])) if f], cells,

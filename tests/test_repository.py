@@ -232,12 +232,13 @@ def readme_cost_column():
 
 def test_readme_cost_table_is_what_the_committed_studies_measured():
     """README's per-10k cost in the study is 10,000 / the median updates/s over the finished runs of
-    docs/results/studies/*/study.json (report.py's "Measured speed"), and reproduce.py's estimate uses the
-    same medians."""
+    docs/results/studies/*/study.json and the one-seed BEAR study kept as history (report.py's "Measured speed"),
+    and reproduce.py's estimate uses the same medians."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import report as RR
     import reproduce as RP
-    folders, _, _ = RR.load_folders(sorted(glob.glob(os.path.join(ROOT, "docs", "results", "studies", "*"))))
+    folders, _, _ = RR.load_folders(sorted(glob.glob(os.path.join(ROOT, "docs", "results", "studies", "*")))
+                                    + [os.path.join(ROOT, "docs", "results", "history", "walker2d-ER7-s0-bear")])
     speeds = {RP.VARIANTS[s].name: u for s, (_, u) in RR.speeds(folders).items()}
     assert readme_cost_column() == {name: round(10_000 / u) for name, u in speeds.items()}
     assert {RP.VARIANTS[s].name: u for s, u in RP.MEASURED_UPDATES_PER_S.items()} == \
@@ -255,6 +256,7 @@ def test_tracked_files_stay_under_20_mb():
 
 
 def test_committed_studies_json_is_readable():
-    for path in glob.glob(os.path.join(ROOT, "docs", "results", "studies", "*", "study.json")):
+    for path in glob.glob(os.path.join(ROOT, "docs", "results", "*", "*", "study.json")) + \
+            glob.glob(os.path.join(ROOT, "docs", "results", "*", "study.json")):
         with open(path) as f:
             assert json.load(f)["format"] == "study-v1"
