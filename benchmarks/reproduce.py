@@ -41,6 +41,7 @@ class Variant:
     name: str  # the paper's name (table column)
     script: str
     flags: tuple
+    top_percent: bool = False  # %BC / %TD3+BC: add --top-percent X, X the dataset's expert share (paper Sec. 6.1)
 
 
 VARIANTS = {v.slug: v for v in (  # the paper's variants in table order (README, "The lab"; docs/bear.md)
@@ -51,8 +52,11 @@ VARIANTS = {v.slug: v for v in (  # the paper's variants in table order (README,
     Variant("td3bc_pp", "TD3BC++", "td3bc_pp.py", ()),
     Variant("bear_ql", "BEAR-QL", "bear_pp.py", ("--gp-lambda", "0", "--no-cr")),
     Variant("bear_pp", "BEAR++", "bear_pp.py", ()),
+    Variant("pct_bc", "%BC", "td3bc_pp.py", ("--alpha", "0", "--gp-lambda", "0", "--no-cr"), top_percent=True),
+    Variant("pct_td3bc", "%TD3+BC", "td3bc_pp.py", ("--gp-lambda", "0", "--no-cr"), top_percent=True),
 )}
-_ALIASES = {"+gp": "td3bc_gp", "+cr": "td3bc_cr", "gp": "td3bc_gp", "cr": "td3bc_cr",
+DEFAULT_VARIANTS = [s for s in VARIANTS if not VARIANTS[s].top_percent]  # the percentile baselines on request
+_ALIASES = {"%bc": "pct_bc", "%td3+bc": "pct_td3bc", "pctbc": "pct_bc", "pcttd3bc": "pct_td3bc", "+gp": "td3bc_gp", "+cr": "td3bc_cr", "gp": "td3bc_gp", "cr": "td3bc_cr",
             "td3bc+gp": "td3bc_gp", "td3bc+cr": "td3bc_cr", "bear": "bear_ql", "bearql": "bear_ql"}
 # Updates per second of one run (one torch thread, evaluations included, the closed-form GP), the median of
 # the finished runs in docs/results/studies/ (150k updates, walker2d and halfcheetah): a 2-core Intel Xeon
@@ -61,6 +65,7 @@ _ALIASES = {"+gp": "td3bc_gp", "+cr": "td3bc_cr", "gp": "td3bc_gp", "cr": "td3bc
 # grid's runs too (docs/results/table1/), which ran at about half these speeds on a later host of the same type.
 MEASURED_UPDATES_PER_S = {"bc": 128, "td3bc": 88, "td3bc_gp": 50, "td3bc_cr": 123, "td3bc_pp": 52,
                           "bear_ql": 16, "bear_pp": 13}
+MEASURED_UPDATES_PER_S.update(pct_bc=MEASURED_UPDATES_PER_S["bc"], pct_td3bc=MEASURED_UPDATES_PER_S["td3bc"])  # same update
 MEASURED_ON = "a 2-core Intel Xeon (AVX-512), one or two runs at a time beside other jobs, one torch thread each"
 
 # ER-k: the final k*10 % of the expert data replaced by random transitions; EM: expert + medium data.
@@ -210,6 +215,12 @@ def script_supports(script, flag):
         return False
 
 
+def expert_percent(setting, ratio):
+    """X of %BC / %TD3+BC: the share of expert transitions in the dataset, in percent (paper Sec. 6.1).
+    ER-r: 100 (1 - r); EM: 50 (the expert's N transitions followed by the medium policy's N)."""
+    return 50.0 if setting == "EM" else round(100 * (1 - ratio), 6)
+
+
 def run_name(variant, dataset_key, seed):
     return f"{variant}__{dataset_key}__s{seed}"
 
@@ -221,9 +232,13 @@ def build_commands(variants, datasets, seeds, scale, out, extra=(), extra_td3bc=
     for ds in datasets:
         for slug in variants:
             v = VARIANTS[slug]
+            if v.top_percent and expert_percent(ds.setting, ds.ratio) >= 100:
+                continue  # X = 100 keeps every transition: %BC is BC there, run for run (tests/test_td3bc_pp.py)
             for seed in seeds:
                 name = run_name(slug, ds.key, seed)
-                cmd = ["python", v.script, *v.flags, "--dataset", ds.path, "--seed", str(seed),
+                cmd = ["python", v.script, *v.flags]
+                cmd += ["--top-percent", f"{expert_percent(ds.setting, ds.ratio):g}"] if v.top_percent else []
+                cmd += ["--dataset", ds.path, "--seed", str(seed),
                        "--total-updates", str(scale.updates), "--eval-every", str(scale.eval_every),
                        "--eval-episodes", str(scale.eval_episodes), "--save-every", str(scale.save_every),
                        "--threads", "1"]
@@ -575,7 +590,7 @@ def manifest(args, argv, scale, datasets, runs, records, previous):
             "note": "the run and build commands start with `python` and run in runs_cwd (the repository root)",
             "scale": dataclasses.asdict(scale), "seeds": list(args.seeds),
             "variants": [{"slug": s, "name": VARIANTS[s].name, "script": VARIANTS[s].script,
-                          "flags": list(VARIANTS[s].flags)} for s in slugs],
+                          "flags": list(VARIANTS[s].flags), "top_percent": VARIANTS[s].top_percent} for s in slugs],
             "datasets": data,
             "extra": {"all": args.extra, "td3bc_pp.py": args.extra_td3bc, "bear_pp.py": args.extra_bear,
                       "gp_closed_form": args.gp_closed_form, "preset": args.preset, "device": args.device},
@@ -588,9 +603,13 @@ def manifest(args, argv, scale, datasets, runs, records, previous):
 # ---------------------------------------------------------------- main
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="variants: " + ", ".join(f"{v.name} ({v.slug}: {v.script} {' '.join(v.flags)})"
+                                epilog="variants: " + ", ".join(f"{v.name} ({v.slug}: {v.script} {' '.join(v.flags)}"
+                                                              f"{' --top-percent X' if v.top_percent else ''})"
                                                               for v in VARIANTS.values()))
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), help="BC TD3+BC +GP +CR TD3BC++ BEAR-QL BEAR++ (default: all)")
+    p.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS,
+                   help="BC TD3+BC +GP +CR TD3BC++ BEAR-QL BEAR++ %%BC %%TD3+BC (default: all but the last two, the "
+                        "paper's percentile baselines: BC and TD3+BC on the top X %% of transitions by reward, X the "
+                        "dataset's expert share)")
     p.add_argument("--datasets", nargs="+", default=None,
                    help=f"TASK:SETTING, SETTING in ER1/ER3/ER5/ER7/EM or a random share (walker2d:0.4); "
                         f"default {' '.join(DEFAULT_DATASETS)} (none when only --dataset-file is given)")

@@ -80,6 +80,21 @@ def test_variant_names_and_aliases():
         RP.parse_variant("CQL")
 
 
+def test_percentile_baselines_train_on_the_expert_share():
+    """Paper Sec. 6.1: %BC and %TD3+BC run BC and TD3+BC on the top X % of transitions by reward, X the share
+    of expert transitions: 100 (1 - r) on ER-r, 50 on EM; on Expert (X = 100) they are BC and TD3+BC."""
+    assert [RP.parse_variant(n) for n in ("%BC", "%TD3+BC")] == ["pct_bc", "pct_td3bc"]
+    assert "pct_bc" not in RP.parse_args([]).variants  # asked for by name
+    ds = RP.plan_datasets(["hopper:ER0", "hopper:ER3", "hopper:ER7", "hopper:EM"], [], 1000)
+    runs = RP.build_commands(["bc", "pct_bc", "pct_td3bc"], ds, [0], RP.Scale(updates=10), "out")
+    got = {r.name: (r.command[2:2 + r.command.index("--dataset") - 2]) for r in runs}
+    bc = ["--alpha", "0", "--gp-lambda", "0", "--no-cr"]
+    assert got["pct_bc__hopper-ER3__s0"] == [*bc, "--top-percent", "70"]
+    assert got["pct_td3bc__hopper-ER7__s0"] == ["--gp-lambda", "0", "--no-cr", "--top-percent", "30"]
+    assert got["pct_bc__hopper-EM__s0"] == [*bc, "--top-percent", "50"]
+    assert "pct_bc__hopper-ER0__s0" not in got and got["bc__hopper-ER0__s0"] == bc
+
+
 def test_dataset_specs():
     assert RP.parse_dataset("walker2d:ER5") == ("walker2d", "ER5", 0.5)
     assert RP.parse_dataset("walker:er3") == ("walker2d", "ER3", 0.3)

@@ -235,6 +235,12 @@ def test_split_holds_out_and_top_percent_keeps_highest_rewards():
     assert all(o < 600 for o in held["expert"]["observations"][:, 0])
     train, _ = T.split_data(data, diag_size=0, top_percent=30, seed=0)
     assert sorted(train["rewards"].tolist()) == list(range(700, 1000))
+    # X = 100 keeps every transition in its order, so %BC on an Expert dataset is BC (the grid runs it once)
+    rng = np.random.default_rng(1)
+    data["rewards"] = rng.permutation(n).astype(np.float32)
+    a, _ = T.split_data(data, diag_size=20, top_percent=100, seed=0)
+    b, _ = T.split_data(data, diag_size=20, top_percent=None, seed=0)
+    assert all(np.array_equal(a[k], b[k]) for k in b)
 
 
 def test_algo_names_of_baselines():
