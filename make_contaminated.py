@@ -78,6 +78,7 @@ SETTINGS["EM"] = ("medium", None, None)
 # A D4RL v0 medium-expert file is two 1M-row files one after the other (D4RL issue #19 shows rows
 # [0, 1e6) of hopper-medium-expert-v0 equal hopper-expert-v0); the file itself says nothing about it.
 MEDIUM_EXPERT_SPLIT = 1_000_000
+GENERATED_SIZE = 1_000_000  # N of a generated expert source when --size is not given (the paper's datasets)
 DEFAULT_POLICY_NOISE = 0.1  # see docs/datasets.md, "Rollout noise"
 ACTION_TOLERANCE = 1e-4  # actions this far outside the action box are clipped, further out refused (as the trainers)
 SOURCE_TYPES = "d4rl:PATH, d4rl-v0:NAME, minari:ID, npz:PATH, random:ENV_ID or policy:PATH"
@@ -112,8 +113,9 @@ def parse_args(argv=None):
     p.add_argument("--env-id", type=str, default=None, help="gymnasium id for evaluation (default: from the task)")
     p.add_argument("--task", type=str, default=None, choices=sorted(TASKS),
                    help="task (default: inferred from the source names)")
-    p.add_argument("--size", type=int, default=1_000_000,
-                   help="N for a generated (random:/policy:) expert source (default %(default)s)")
+    p.add_argument("--size", type=int, default=None,
+                   help="N, the expert data's size before contamination: the transitions rolled out for a generated "
+                        "(random:/policy:) expert (default 1,000,000), or the first N of a file's (default: all)")
     p.add_argument("--non-expert-size", type=int, default=None,
                    help="transitions rolled out for a generated non-expert source (default: as many as needed)")
     p.add_argument("--policy-noise", type=float, default=None,
@@ -310,9 +312,16 @@ def build(args):
     expert_spec, other_spec, mode, ratio, part, setting, given_task = recipe(args)
     # A generated expert (random:/policy:) has N = --size; only the N - n kept are rolled out.
     generated = expert_spec.split(":")[0] in ("random", "policy")
-    n_total = args.size if generated and mode == "replace" else None
-    expert = load_source(expert_spec, "expert", split_counts(n_total, ratio)[0] if n_total else args.size,
+    size = args.size or GENERATED_SIZE
+    n_total = (size if generated else args.size) if mode == "replace" else None
+    expert = load_source(expert_spec, "expert", split_counts(n_total, ratio)[0] if n_total else size,
                          args.seed, given_task, args)
+    if n_total and not generated:  # a file's first N rows are the expert data; the kept N - n must be there
+        need = split_counts(n_total, ratio)[0]
+        if n_rows(expert.data) < need:
+            raise UsageError(f"the expert source {expert_spec} has {n_rows(expert.data):,} transitions, {need:,} are "
+                             f"needed (--size {n_total:,} at ratio {float(ratio):g}); pass a smaller --size or a "
+                             "larger source")
     task = given_task or expert.task
     env_id = args.env_id or expert.env_id
     if env_id is None:
@@ -328,7 +337,7 @@ def build(args):
     if mode == "replace" and other_spec:
         n_other = split_counts(n_total or n_rows(expert.data), ratio)[1]
     if other_spec and (mode == "concat" or n_other):
-        size = args.non_expert_size or (n_other if mode == "replace" else args.size)
+        size = args.non_expert_size or (n_other if mode == "replace" else size)
         other = load_source(other_spec, "non-expert", size, args.seed + 1, given_task, args,
                             same_env_as=(expert.env_id or env_id, expert_spec))
         sources.append(other)
@@ -351,6 +360,7 @@ def build(args):
             raise UsageError(f"{expert_spec} carries no expert labels; pass --non-expert SRC for EM")
     elif other is None and "is_expert" in expert.data and ratio == 0:
         data = expert.data  # one source that labels its own data (npz, D4RL medium-expert file)
+        data = closed({k: v[:n_total] for k, v in data.items()}) if n_total else data
     else:
         data = mix_replace(expert.data, other.data if other else None, ratio, part, n_total)
 
@@ -451,6 +461,8 @@ def load_source(spec, role, size, seed, task, args, same_env_as=None):
     env_id = env_id or (TASKS[task].env_id if task else None)
     check_env(env_id)
     data = check_dataset(data, spec, labels=scheme == "npz" or "is_expert" in data)
+    if not n_rows(data):
+        raise UsageError(f"{spec} holds no transitions; pass a source with data")
     if scheme == "npz":  # a file of this format, maybe hand-made: its trajectory flags are checked too
         check_trajectories(data, spec)
     if file is not None:
@@ -467,8 +479,7 @@ def read_d4rl(path, task=None, medium_expert_split=MEDIUM_EXPERT_SPLIT):
     observation belongs to the other file, is dropped like any file's last row."""
     import h5py
 
-    if not os.path.isfile(path):
-        raise UsageError(f"no such file: {path}; check the path, or use d4rl-v0:NAME to download the paper's files")
+    need_file(path, "D4RL HDF5", "check the path, or use d4rl-v0:NAME to download the paper's files")
     try:
         with h5py.File(path, "r") as f:
             missing = [k for k in ("observations", "actions", "rewards", "terminals")
@@ -584,8 +595,7 @@ def read_minari(dataset_id):
 
 def read_npz(path):
     """A file in this format, e.g. one written earlier or by a user from their own data."""
-    if not os.path.isfile(path):
-        raise UsageError(f"no such file: {path}; check the path")
+    need_file(path, ".npz")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -634,8 +644,7 @@ def load_policy(path):
     import torch
     import torch.nn as nn
 
-    if not os.path.isfile(path):
-        raise UsageError(f"no such policy file: {path}; check the path")
+    need_file(path, "policy.pt")
     try:
         p = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as e:  # pickle errors, RuntimeError, zipfile errors
@@ -835,6 +844,8 @@ def describe(path, discount=DISCOUNT):
     data, _, _, _ = read_npz(path)
     meta = json.loads(str(np.load(path, allow_pickle=False)["metadata"]))
     data = check_dataset(data, path, labels=True)
+    if not n_rows(data):
+        raise UsageError(f"{path} holds no transitions; build it again with make_contaminated.py")
     ends = data["terminals"] | data["timeouts"]
     ends[-1] = True
     first = np.concatenate([[0], np.flatnonzero(ends)[:-1] + 1])  # each episode's first row
@@ -900,6 +911,14 @@ def source_kind(spec):
         if any(w in name for w in words):
             return kind
     return "policy" if spec.startswith("policy:") else "custom"
+
+
+def need_file(path, kind, hint="check the path"):
+    """One line for a file argument that is not a file: a folder, or nothing."""
+    if os.path.isdir(path):
+        raise UsageError(f"{path} is a folder, not a {kind} file; pass the file itself")
+    if not os.path.isfile(path):
+        raise UsageError(f"no such {'policy ' if kind == 'policy.pt' else ''}file: {path}; {hint}")
 
 
 def one_line(exc):

@@ -740,6 +740,41 @@ def test_bad_input_in_process(tmp_path, outdir, capsys):
     mc_assert_error(rc, err, outdir, [], ".npz")
 
 
+def test_empty_folder_and_short_sources_end_in_one_line(tmp_path, outdir, capsys):
+    """A source with no rows, a folder where a file goes, and an expert file shorter than the N - n rows the
+    setting keeps at --size N: each is one line `error: ...` with exit 2, and nothing is written."""
+    good = mc_npz_file(tmp_path / "hopper.npz", "Hopper-v5", n=40, dims=(11, 3))
+    with np.load(good, allow_pickle=False) as z:
+        np.savez_compressed(tmp_path / "empty.npz", **{k: z[k][:0] if z[k].ndim else z[k] for k in z.files})
+    empty = tmp_path / "empty.npz"
+    folder = tmp_path / "a folder.npz"
+    folder.mkdir()
+    cases = [
+        (["--expert", f"npz:{empty}", "--ratio", 0, "--task", "hopper"], "no transitions"),
+        (["--expert", f"npz:{good}", "--non-expert", f"npz:{empty}", "--setting", "ER5"], "no transitions"),
+        (["--expert", f"npz:{folder}", "--ratio", 0], "is a folder"),
+        (["--expert", f"policy:{tmp_path}", "--ratio", 0], "is a folder"),
+        (["--expert", f"d4rl:{tmp_path}", "--ratio", 0], "is a folder"),
+        (["--expert", f"npz:{good}", "--non-expert", "random:Hopper-v5", "--setting", "ER5", "--size", 100],
+         "50 are needed"),  # ER5 keeps the first 50 of N = 100; the file has 40
+        (["--expert", f"npz:{good}", "--ratio", 0, "--size", 41], "41 are needed"),
+    ]
+    for argv, word in cases:
+        rc, _, err = mc_main(capsys, *argv, "--out", outdir / "x.npz")
+        mc_assert_error(rc, err, outdir, [], word)
+    for path, word in ((folder, "is a folder"), (empty, "no transitions")):
+        rc, _, err = mc_main(capsys, "--describe", path)
+        mc_assert_error(rc, err, outdir, [], word)
+    # --size N of a file expert: its first N rows are the expert data, the last n of them replaced
+    rc, _, err = mc_main(capsys, "--expert", f"npz:{good}", "--non-expert", "random:Hopper-v5", "--setting", "ER5",
+                         "--size", 40, "--out", outdir / "y.npz")
+    assert rc == 0, err
+    y, _ = mc_load(outdir / "y.npz")
+    assert (len(y["rewards"]), int(y["is_expert"].sum())) == (40, 20)
+    with np.load(good, allow_pickle=False) as z:
+        np.testing.assert_array_equal(y["observations"][:20], z["observations"][:20])
+
+
 def test_interrupt_while_writing_leaves_nothing(tmp_path, outdir, capsys, monkeypatch):
     hop = mc_d4rl_file(tmp_path / "hopper_expert.hdf5", [1000], timeouts=False)
 

@@ -1,6 +1,6 @@
 """The repository as a reader meets it: every path it names exists, nothing points outside it, no tracker
-words, the trainers' banner names what a copy needs, and README's cost table agrees with the committed
-studies. Scope: the code (*.py, *.sh, .ci/run), README.md and every markdown page; run records (json, csv,
+words, the trainers' banner names what a copy needs, docs/performance.md's cost table agrees with the committed
+studies, and README's install line is the one recipe every page gives. Scope: the code (*.py, *.sh, .ci/run), README.md and every markdown page; run records (json, csv,
 log) are data as written when they ran and are not read here."""
 import ast
 import functools
@@ -217,9 +217,9 @@ def test_banner_names_every_name_the_method_calls_from_below_it(script):
     assert words[re.search(r"call (\w+) names", banner.replace("\n# ", " ")).group(1)] == len(names)
 
 
-def readme_cost_column():
-    """{variant name: seconds per 10,000 updates} from the study column of README's cost table."""
-    with open(os.path.join(ROOT, "README.md")) as f:
+def cost_column():
+    """{variant name: seconds per 10,000 updates} from the study column of docs/performance.md's cost table."""
+    with open(os.path.join(ROOT, "docs", "performance.md")) as f:
         text = f.read()
     table = re.search(r"<!-- cost table -->\n(.*?)\n\n", text, flags=re.S).group(1)
     out = {}
@@ -230,8 +230,8 @@ def readme_cost_column():
     return out
 
 
-def test_readme_cost_table_is_what_the_committed_studies_measured():
-    """README's per-10k cost in the study is 10,000 / the median updates/s over the finished runs of
+def test_cost_table_is_what_the_committed_studies_measured():
+    """docs/performance.md's per-10k cost in the study is 10,000 / the median updates/s over the finished runs of
     docs/results/studies/*/study.json and the one-seed BEAR study kept as history (report.py's "Measured speed"),
     and reproduce.py's estimate uses the same medians."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
@@ -240,9 +240,11 @@ def test_readme_cost_table_is_what_the_committed_studies_measured():
     folders, _, _ = RR.load_folders(sorted(glob.glob(os.path.join(ROOT, "docs", "results", "studies", "*")))
                                     + [os.path.join(ROOT, "docs", "results", "history", "walker2d-ER7-s0-bear")])
     speeds = {RP.VARIANTS[s].name: u for s, (_, u) in RR.speeds(folders).items()}
-    assert readme_cost_column() == {name: round(10_000 / u) for name, u in speeds.items()}
-    assert {RP.VARIANTS[s].name: u for s, u in RP.MEASURED_UPDATES_PER_S.items()} == \
-        {name: round(u) for name, u in speeds.items()}
+    assert cost_column() == {name: round(10_000 / u) for name, u in speeds.items()}
+    measured = {s: u for s, u in RP.MEASURED_UPDATES_PER_S.items() if not RP.VARIANTS[s].top_percent}
+    assert {RP.VARIANTS[s].name: u for s, u in measured.items()} == {name: round(u) for name, u in speeds.items()}
+    # %BC and %TD3+BC run BC's and TD3+BC's update on fewer rows: the same speed
+    assert (RP.MEASURED_UPDATES_PER_S["pct_bc"], RP.MEASURED_UPDATES_PER_S["pct_td3bc"]) == (measured["bc"], measured["td3bc"])
 
 
 @pytest.mark.skipif(not os.path.exists(os.path.join(ROOT, ".git")) or subprocess.run(
@@ -260,3 +262,31 @@ def test_committed_studies_json_is_readable():
             glob.glob(os.path.join(ROOT, "docs", "results", "*", "study.json")):
         with open(path) as f:
             assert json.load(f)["format"] == "study-v1"
+
+
+def readme_block(name):
+    """The command lines of README's fenced block after `<!-- ci:NAME -->`, as .ci/run reads them."""
+    with open(os.path.join(ROOT, "README.md")) as f:
+        text = f.read()
+    block = re.search(rf"<!-- ci:{name} -->\n```\w*\n(.*?)\n```", text, flags=re.S).group(1)
+    return [c for c in (re.sub(r"\s*#.*$", "", line).strip() for line in block.splitlines()) if c]
+
+
+def test_one_install_recipe_everywhere():
+    """CI runs README's install, run and test blocks as written (.ci/run reads them out of README), and the
+    other pages that tell how to install give README's pip line, not a recipe of their own."""
+    install, run, test = (readme_block(b) for b in ("install", "run", "test"))
+    pip = [c for c in install if c.startswith("pip install")]
+    assert pip == ["pip install torch==2.13.0 -r requirements.txt"] and "venv" in install[0]
+    assert run == ["python td3bc_pp.py", "python bear_pp.py"]
+    assert test[-1] == "python -m pytest -q tests"
+    with open(os.path.join(ROOT, ".ci", "run")) as f:
+        ci = f.read()
+    assert all(f'eval "$(readme {b})"' in ci for b in ("install", "test")) and "< <(readme run)" in ci
+    for page in ("requirements.txt", os.path.join("docs", "lab.md")):
+        with open(os.path.join(ROOT, page)) as f:
+            text = f.read()
+        assert pip[0] in text, page
+        assert all(c == pip[0] for c in re.findall(r"pip install [^`\n]*", text) if "torch" in c), page
+    with open(os.path.join(ROOT, "README.md")) as f:
+        assert len(f.read().splitlines()) <= 100  # README: what it is, install, run, test, where to read more

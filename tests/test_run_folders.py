@@ -225,11 +225,17 @@ def test_unwritable_runs_dir_is_one_line(module, data, tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------- commands to paste
 def pasted(command, cwd):
-    """Run `command` as a user pasting it into bash would, with `python` this interpreter."""
+    """Run `command` as a user pasting it into bash would, with `python` this interpreter.
+
+    `python` is a script that execs this interpreter by its own path: a symlink to a virtual
+    environment's interpreter would run as the base Python, without the environment's packages."""
     bin_dir = os.path.join(cwd, "bin")
     os.makedirs(bin_dir, exist_ok=True)
-    if not os.path.exists(os.path.join(bin_dir, "python")):
-        os.symlink(sys.executable, os.path.join(bin_dir, "python"))
+    wrapper = os.path.join(bin_dir, "python")
+    if not os.path.exists(wrapper):
+        with open(wrapper, "w") as f:
+            f.write(f'#!/bin/sh\nexec {shlex.quote(sys.executable)} "$@"\n')
+        os.chmod(wrapper, 0o755)
     env = dict(os.environ, PATH=bin_dir + os.pathsep + os.environ["PATH"])
     return subprocess.run(["bash", "-c", command], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
 

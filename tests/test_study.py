@@ -801,7 +801,7 @@ def test_ray_ctrl_c_stops_the_children(tmp_path):
 def test_report_reads_plain_run_folders(tmp_path):
     runs = tmp_path / "runs"
     for i, (algo, seed, scores) in enumerate((("TD3+BC", 0, [20, 80, 10]), ("TD3BC++", 0, [50, 90, 95]),
-                                              ("TD3+BC", 1, [40, 60, 20]), ("%BC", 0, [1, 2]))):
+                                              ("TD3+BC", 1, [40, 60, 20]), ("%TD3+BC+GP", 0, [1, 2]))):
         run = runs / ("nested" if i == 2 else "") / f"expert-random-50__run{i}"  # found at any depth
         run.mkdir(parents=True)
         cfg = {"algo": algo, "seed": seed, "dataset_metadata": {"task": "walker2d", "ratio": 0.5,
@@ -817,7 +817,7 @@ def test_report_reads_plain_run_folders(tmp_path):
     mean = sum(vals) / 6
     std = (sum((v - mean) ** 2 for v in vals) / 6) ** 0.5
     assert t1[("walker2d", "ER5")][:2] == [f"{mean:.1f} ± {std:.1f}", "78.3 ± 20.1"]  # {50, 90, 95}: population std 20.1
-    assert "ignored run folder" in res.stderr and "'%BC' is no Table 1 variant" in res.stderr
+    assert "ignored run folder" in res.stderr and "'%TD3+BC+GP' is no Table 1 variant" in res.stderr
     one = run_cli("report.py", str(runs / "expert-random-50__run1"), "--no-plots", "--md", str(tmp_path / "one.md"),
                   "--final-evals", "3")
     assert one.returncode == 0 and "| walker2d | ER5 | 78.3 ± 20.1 |" in (tmp_path / "one.md").read_text()
