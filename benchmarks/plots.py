@@ -5,12 +5,8 @@ import os
 import reproduce as R
 
 COLORS = {"bc": "#7f7f7f", "td3bc": "#d62728", "td3bc_gp": "#ff7f0e", "td3bc_cr": "#9467bd",
-          "td3bc_pp": "#1f77b4", "bear_ql": "#8c564b", "bear_pp": "#2ca02c"}
+          "td3bc_pp": "#1f77b4", "bear_ql": "#8c564b", "bear_pp": "#2ca02c", "pct_bc": "#bcbd22", "pct_td3bc": "#e377c2"}
 SCORE = "eval/normalized_score"
-
-
-def qhist_name(row):
-    return f"qhist_{row[0]}-{row[1]}.png"
 
 
 def seeds_label(n):
@@ -78,8 +74,25 @@ def hist_choice(rows, cells_by_row, wanted=None, setting_key=None):
     return row, pair(cells_by_row[row])
 
 
-def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_key, hist_rows=None):
-    """Write the PNGs; returns [(title, path, caption)]. experts[row]: a score for the dotted line or None."""
+def _grid(keys, plt, width=5.0, height=3.4):
+    """A figure with one panel per key, the keys given as rows of a grid; the unused panels hidden.
+    Returns (fig, {key: ax})."""
+    ncols = max(len(row) for row in keys)
+    fig, axes = plt.subplots(len(keys), ncols, figsize=(width * ncols, height * len(keys)), squeeze=False)
+    out = {}
+    for i, row in enumerate(keys):
+        for j in range(ncols):
+            if j < len(row):
+                out[row[j]] = axes[i, j]
+            else:
+                axes[i, j].set_visible(False)
+    return fig, out
+
+
+def plot_all(rows, cells_by_row, levels, plot_dir, curve, fmt_steps, hist_rows=None):
+    """Write the PNGs: the learning curves of each task in one grid, Figs. 3 and 4 over every cell with their
+    diagnostics, Fig. 6 for the chosen settings; returns [(title, path, caption)]. levels[task]: the expert
+    level (the dotted line) or None."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -89,122 +102,119 @@ def plot_all(rows, cells_by_row, experts, plot_dir, curve, fmt_steps, setting_ke
     os.makedirs(plot_dir, exist_ok=True)
     made = []
 
-    def save(fig, name, title, caption, rect=None):
+    def save(fig, name, title, caption, legend=False):
         path = os.path.join(plot_dir, name)
-        fig.tight_layout(rect=rect)
-        fig.savefig(path, dpi=110)
+        if legend:  # one legend for every panel, under them
+            got = {lab: h for ax in fig.axes for h, lab in zip(*ax.get_legend_handles_labels())}
+            fig.legend(list(got.values()), list(got), loc="lower center", ncol=len(got), fontsize=8)
+        fig.tight_layout(rect=(0, 0.06 if legend else 0, 1, 1))
+        fig.savefig(path, dpi=90)
         plt.close(fig)
         made.append((title, path, caption))
 
-    def present(cells, slugs):
-        return [s for s in slugs if s in cells and any(r.rows for r in cells[s].runs)]
+    def present(row, slugs, key=SCORE):
+        cells = cells_by_row[row]
+        return [s for s in slugs if s in cells and any(r.series(key)[0] for r in cells[s].runs)]
 
-    def metrics_figure(families, cells, metrics, name, ylabel, title, caption, note=None):
-        """note: a line printed under the panels (and appended to the caption)."""
-        if not families:
-            return
-        if not any(len(cells[s].seeds) > 1 for fam in families for s in fam):
-            caption = caption.replace("mean over seeds", "one seed each")
-        fig, axes = plt.subplots(1, len(families), figsize=(6.5 * len(families), 4.2), squeeze=False)
-        drawn = False
-        for ax, fam in zip(axes[0], families):
-            for s in fam:
-                for key, style, label in metrics:
-                    steps, mean, _, _ = curve(cells[s].runs, key)
+    def several(pairs):
+        return any(len(cells_by_row[row][s].seeds) > 1 for row, slugs in pairs for s in slugs)
+
+    def by_task(rows_):
+        return [[r for r in rows_ if r[0] == t] for t in dict.fromkeys(t for t, _ in rows_)]
+
+    for task_rows in by_task([r for r in rows if present(r, list(R.VARIANTS))]):
+        task, drawn = task_rows[0][0], [(row, present(row, list(R.VARIANTS))) for row in task_rows]
+        fig, axes = _grid([task_rows[i:i + 3] for i in range(0, len(task_rows), 3)], plt)
+        for row, slugs in drawn:
+            ax = axes[row]
+            for s in slugs:
+                cell = cells_by_row[row][s]
+                steps, mean, lo, hi = curve(cell.runs, SCORE)
+                ax.plot(steps, mean, color=COLORS[s], label=f"{R.VARIANTS[s].name} ({seeds_label(len(cell.seeds))})")
+                if len(cell.seeds) > 1:
+                    ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0)
+            if levels.get(task) is not None:
+                ax.axhline(levels[task], color="k", linestyle=":", linewidth=1, label="expert level")
+            values = [v for s in slugs for r in cells_by_row[row][s].runs for v in r.series(SCORE)[1]]
+            ax.set_ylim(min(0.0, min(values)) - 3, max(100.0, max(values)) + 3)
+            ax.set(ylabel="normalised score", title=f"{task} {'Expert' if row[1] == 'ER0' else row[1]}"
+                   + ("" if several([(row, slugs)]) else ": one seed each"))
+            _updates_axis(ax, FuncFormatter)
+            ax.legend(fontsize=7)
+        save(fig, f"curves_{task}.png", f"Learning curves, {task}",
+             "normalised score per evaluation; " + ("line: mean over seeds, band: min–max over seeds (none for one "
+                                                    "seed)" if several(drawn) else "one seed each") + "; dotted: the expert level")
+
+    figs = [("gradnorm.png", "‖∇ₐQ‖ with and without GP (Fig. 3)", "td3bc td3bc_gp td3bc_cr td3bc_pp bear_ql bear_pp",
+             "diag/grad_norm_policy", "‖∇ₐQ‖ at π(s)", "‖∇ₐQ₁‖ at the policy's actions on held-out states"),
+            ("divergence.png", "Divergence on expert vs non-expert states (Fig. 4)", "td3bc td3bc_pp bear_ql bear_pp",
+             "diag/divergence_p75", "divergence p75 of ‖π(s) − a‖²", "75th percentile of ‖π(s) − a‖² on held-out transitions")]
+    for name, title, slugs, key, ylabel, what in figs:
+        drawn = [(row, present(row, slugs.split(), f"{key}_nonexpert")) for row in rows]
+        drawn = [(row, s) for row, s in drawn if s]
+        if not drawn:
+            continue
+        fig, axes = _grid(by_task([row for row, _ in drawn]), plt, 4.2, 3.0)
+        for row, got in drawn:
+            ax = axes[row]
+            for s in got:
+                for where, style in (("nonexpert", "-"), ("expert", "--")):
+                    steps, mean, _, _ = curve(cells_by_row[row][s].runs, f"{key}_{where}")
                     pts = [(x, y) for x, y in zip(steps, mean) if y > 0]
                     if pts:
-                        ax.plot(*zip(*pts), linestyle=style, color=COLORS[s], label=f"{R.VARIANTS[s].name}: {label}")
-                        drawn = True
-            ax.set_ylabel(ylabel)
+                        ax.plot(*zip(*pts), linestyle=style, color=COLORS[s], label=R.VARIANTS[s].name)
+            ax.set(ylabel=ylabel, title=f"{row[0]} {row[1]}")
             _updates_axis(ax, FuncFormatter)
             _log_axis(ax, LogLocator, FuncFormatter, NullFormatter)
-            if ax.get_legend_handles_labels()[0]:
+        note = cr_note([s for s in ("td3bc_pp", "bear_pp") if any(s in got for _, got in drawn)]) if "Fig. 4" in title else None
+        save(fig, name, title, f"{what}; " + ("mean over seeds" if several(drawn) else "one seed each")
+             + "; solid: non-expert states, dashed: expert states; log scale" + (f"; {note}" if note else ""), True)
+
+    picks = [p for p in (hist_choice(rows, cells_by_row, r, setting_key_of(rows)) for r in (hist_rows or [None])) if p]
+    picks = list({p[0]: p for p in picks}.values())
+    if picks:
+        fig, axes = _grid([[(row, 0), (row, 1), (row, 2)] for row, _ in picks], plt, 4.6, 3.3)
+        for row, pair in picks:
+            for col, slug in enumerate(pair):
+                run = min((r for r in cells_by_row[row][slug].runs if q_file(r)), key=lambda r: r.seed)
+                with np.load(q_file(run), allow_pickle=False) as z:
+                    qe, qn, steps = z["q_expert"], z["q_nonexpert"], z["step"]
+                ax = axes[(row, col)]
+                both = np.concatenate([qe[-1], qn[-1]])
+                bins = np.linspace(both.min(), both.max(), 41) if both.max() > both.min() else 40
+                ax.hist(qn[-1], bins=bins, color="#d62728", alpha=0.45, label=f"non-expert actions ({qn.shape[1]})")
+                ax.hist(qe[-1], bins=bins, color="#1f77b4", alpha=0.8, histtype="step", linewidth=1.8,
+                        label=f"expert actions ({qe.shape[1]})")
+                ax.set(title=f"{row[0]} {row[1]}: {R.VARIANTS[slug].name}, seed {run.seed}, update "
+                             f"{fmt_steps(int(steps[-1]))}", xlabel="Q(s, a) of held-out dataset actions", ylabel="count")
                 ax.legend(fontsize=7)
-        if drawn:
-            fig.suptitle(title, fontsize=10)
-            if note:
-                fig.text(0.5, 0.01, note, ha="center", va="bottom", fontsize=8, wrap=True)
-            save(fig, name, title, caption + (f"; {note}" if note else ""), (0, 0.1, 1, 1) if note else None)
-        else:
-            plt.close(fig)
-
-    for row in rows:
-        key, cells = f"{row[0]}-{row[1]}", cells_by_row[row]
-        slugs = present(cells, list(R.VARIANTS))
-        if slugs:
-            # One panel per family (the TD3 variants with BC; BEAR-QL and BEAR++) where a row has both.
-            bear = [s for s in slugs if s.startswith("bear")]
-            panels = [f for f in ([s for s in slugs if s not in bear], bear) if f]
-            fig, axes = plt.subplots(1, len(panels), figsize=(7 * len(panels), 4.2), squeeze=False, sharey=True)
-            several = [len(cells[s].seeds) > 1 for s in slugs]
-            title, caption = (("one seed each", "normalised score per evaluation; one seed each") if not any(several) else
-                              ("mean over seeds, min–max shaded", "normalised score per evaluation; line: mean over "
-                               "seeds, band: min–max over seeds" + ("" if all(several) else " (none for one seed)")))
-            for ax, panel in zip(axes[0], panels):
-                for s in panel:
-                    steps, mean, lo, hi = curve(cells[s].runs, SCORE)
-                    if steps:
-                        ax.plot(steps, mean, color=COLORS[s],
-                                label=f"{R.VARIANTS[s].name} ({seeds_label(len(cells[s].seeds))})")
-                        if len(cells[s].seeds) > 1:
-                            ax.fill_between(steps, lo, hi, color=COLORS[s], alpha=0.15, linewidth=0)
-                if experts.get(row) is not None:
-                    ax.axhline(experts[row], color="k", linestyle=":", linewidth=1, label="expert score")
-                which = ("" if len(panels) == 1 else ", BEAR-QL and BEAR++" if panel is bear else ", the TD3 variants")
-                ax.set(ylabel="normalised score", title=f"{row[0]} {row[1]}{which}: {title}")
-                _updates_axis(ax, FuncFormatter)
-                ax.legend(fontsize=8)
-            save(fig, f"curves_{key}.png", f"Learning curves, {row[0]} {row[1]}", caption)
-        metrics_figure([f for f in (present(cells, ["td3bc", "td3bc_gp", "td3bc_cr", "td3bc_pp"]),
-                                    present(cells, ["bear_ql", "bear_pp"])) if f], cells,
-                       [("diag/grad_norm_policy_nonexpert", "-", "non-expert states, at π(s)"),
-                        ("diag/grad_norm_policy_expert", "--", "expert states, at π(s)"),
-                        ("gp/grad_norm_mean", ":", "GP pairs (random a)")],
-                       f"gradnorm_{key}.png", "‖∇ₐQ‖", f"‖∇ₐQ‖ with and without GP (Fig. 3), {row[0]} {row[1]}",
-                       "mean over seeds; log scale; gp/grad_norm_mean only where GP is on")
-        metrics_figure([f for f in (present(cells, ["td3bc", "td3bc_pp"]), present(cells, ["bear_ql", "bear_pp"])) if f],
-                       cells, [("diag/divergence_p75_nonexpert", "-", "non-expert states"),
-                               ("diag/divergence_p75_expert", "--", "expert states")],
-                       f"divergence_{key}.png", "divergence p75 of ‖π(s) − a‖²",
-                       f"Divergence on expert vs non-expert states (Fig. 4), {row[0]} {row[1]}",
-                       "75th percentile of ‖π(s) − a‖² on held-out transitions; mean over seeds; log scale",
-                       cr_note([s for s in ("td3bc_pp", "bear_pp") if s in cells]))
-
-    for pick in [hist_choice(rows, cells_by_row, r, setting_key) for r in (hist_rows or [None])]:
-        if not pick:
-            continue
-        row, pair = pick
-        fig, axes = plt.subplots(2, 2, figsize=(10, 6.5))
-        for col, slug in enumerate(pair):
-            run = min((r for r in cells_by_row[row][slug].runs if q_file(r)), key=lambda r: r.seed)
-            with np.load(q_file(run), allow_pickle=False) as z:
-                qe, qn, steps = z["q_expert"], z["q_nonexpert"], z["step"]
-            ax = axes[0, col]
-            both = np.concatenate([qe[-1], qn[-1]])
-            bins = np.linspace(both.min(), both.max(), 41) if both.max() > both.min() else 40
-            ax.hist(qn[-1], bins=bins, color="#d62728", alpha=0.45, label=f"non-expert actions ({qn.shape[1]})")
-            ax.hist(qe[-1], bins=bins, color="#1f77b4", alpha=0.8, histtype="step", linewidth=1.8,
-                    label=f"expert actions ({qe.shape[1]})")
-            ax.set(title=f"{R.VARIANTS[slug].name}, seed {run.seed}, update {fmt_steps(int(steps[-1]))}",
-                   xlabel="Q(s, a) of held-out dataset actions", ylabel="count")
-            ax.legend(fontsize=8)
-            ax = axes[1, col]
-            n = len(cells_by_row[row][slug].seeds)
-            several = n > 1
-            for k, color, label in (("diag/q_expert_mean", "#1f77b4", "expert"),
-                                    ("diag/q_nonexpert_mean", "#d62728", "non-expert")):
-                st, mean, lo, hi = curve(cells_by_row[row][slug].runs, k)
-                if st:
-                    ax.plot(st, mean, color=color, label=f"mean Q, {label} actions")
-                    if several:
-                        ax.fill_between(st, lo, hi, color=color, alpha=0.15, linewidth=0)
-            ax.set_ylabel(f"mean Q ({seeds_label(n)}" + (", min–max shaded)" if several else ")"))
+            ax = axes[(row, 2)]
+            for slug in pair:
+                cell = cells_by_row[row][slug]
+                for k, style, what in (("diag/q_expert_mean", "-", "expert"), ("diag/q_nonexpert_mean", "--", "non-expert")):
+                    st, mean, lo, hi = curve(cell.runs, k)
+                    if st:
+                        ax.plot(st, mean, color=COLORS[slug], linestyle=style,
+                                label=f"{R.VARIANTS[slug].name}, {what} a ({seeds_label(len(cell.seeds))})")
+                        if len(cell.seeds) > 1:
+                            ax.fill_between(st, lo, hi, color=COLORS[slug], alpha=0.15, linewidth=0)
+            ax.set(title=f"{row[0]} {row[1]}: mean Q over training", ylabel="mean Q of held-out actions")
             _updates_axis(ax, FuncFormatter)
-            ax.legend(fontsize=8)
-        save(fig, qhist_name(row), f"Q values of expert vs non-expert actions (Fig. 6), {row[0]} {row[1]}",
-             f"top: histograms at the final evaluation ({R.VARIANTS[pair[0]].name} without GP, "
-             f"{R.VARIANTS[pair[1]].name} with GP); bottom: mean Q over training")
+            ax.legend(fontsize=7)
+        where = " and ".join(f"{row[0]} {row[1]}" for row, _ in picks)
+        save(fig, "qhist.png", f"Q values of expert vs non-expert actions (Fig. 6), {where}",
+             "left: histograms at the final evaluation, without GP and with GP; right: mean Q over training"
+             + (" (band: min–max over seeds)" if any(len(cells_by_row[row][s].seeds) > 1 for row, p in picks for s in p)
+                else ""))
     return made
+
+
+def setting_key_of(rows):
+    """The order of settings by their random share, for hist_choice (EM first, then ER0 ... ER7 by name)."""
+    def key(setting):
+        digits = "".join(c for c in setting if c.isdigit() or c == ".")
+        return (0.05 if setting.upper() == "EM" else float(digits) / 10 if digits else -1.0)
+    return key
 
 
 def plot_long(groups, experts, plot_dir, long_after, until, curve):
