@@ -138,7 +138,7 @@ def plot_all(rows, cells_by_row, levels, plot_dir, curve, fmt_steps, hist_rows=N
             values = [v for s in slugs for r in cells_by_row[row][s].runs for v in r.series(SCORE)[1]]
             ax.set_ylim(min(0.0, min(values)) - 3, max(100.0, max(values)) + 3)
             ax.set(ylabel="normalised score", title=f"{task} {'Expert' if row[1] == 'ER0' else row[1]}"
-                   + ("" if several([(row, slugs)]) else ": one seed each"))
+                   + (": mean over seeds, min–max shaded" if several([(row, slugs)]) else ": one seed each"))
             _updates_axis(ax, FuncFormatter)
             ax.legend(fontsize=7)
         save(fig, f"curves_{task}.png", f"Learning curves, {task}",
@@ -167,6 +167,7 @@ def plot_all(rows, cells_by_row, levels, plot_dir, curve, fmt_steps, hist_rows=N
             _updates_axis(ax, FuncFormatter)
             _log_axis(ax, LogLocator, FuncFormatter, NullFormatter)
         note = cr_note([s for s in ("td3bc_pp", "bear_pp") if any(s in got for _, got in drawn)]) if "Fig. 4" in title else None
+        fig.suptitle(f"{title}" + (f"\n{note}" if note else ""), fontsize=9)
         save(fig, name, title, f"{what}; " + ("mean over seeds" if several(drawn) else "one seed each")
              + "; solid: non-expert states, dashed: expert states; log scale" + (f"; {note}" if note else ""), True)
 

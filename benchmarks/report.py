@@ -316,7 +316,8 @@ STANDING_RULE = (f"a variant *holds* when its score is at least the expert level
 
 
 def standing(cell, level):
-    """'holds', 'fails', 'falls', 'partial' (STANDING_RULE), 'running' while a run is unfinished, None unmeasured."""
+    """'holds', 'fails', 'falls', 'partial' (STANDING_RULE), 'running' while a run is unfinished, 'no expert level'
+    where holds and partial cannot be told apart, None unmeasured."""
     if cell is None or not cell.runs:
         return None
     if any(not r.done for r in cell.runs):
@@ -327,13 +328,15 @@ def standing(cell, level):
         return "fails"
     if any(fell(r) for r in cell.runs):
         return "falls"
-    return "holds" if level is not None and cell.mean >= level - HOLDS_WITHIN else "partial"
+    if level is None:
+        return "no expert level"
+    return "holds" if cell.mean >= level - HOLDS_WITHIN else "partial"
 
 
 def pair_verdict(b, p, level, base="TD3+BC", plus="TD3BC++"):
     """One cell's verdict on the paper's two claims from the baseline's (b) and its ++ version's (p) cells."""
     bs, ps = standing(b, level), standing(p, level)
-    if bs in (None, "running") or ps in (None, "running"):
+    if {bs, ps} & {None, "running", "no expert level"}:
         return None
     gap = p.mean - b.mean
     if bs == "holds" and ps == "holds":
@@ -575,7 +578,7 @@ def claims(rows, cells, levels):
     counts = []
     for v in COLUMNS:
         st = [standing(cells[row].get(v), levels[row[0]]) for row in rows]
-        st = [x for x in st if x not in (None, "running")]
+        st = [x for x in st if x not in (None, "running", "no expert level")]
         if st:
             counts.append(f"{R.VARIANTS[v].name} " + ", ".join(f"{w} {st.count(w)}" for w in
                                                                 ("holds", "partial", "falls", "fails") if w in st))
@@ -662,8 +665,10 @@ def build_report(folders, final_evals=None, md_path=None, plot_dir=None, hist_ro
     named = "; ".join(f"{', '.join(tasks)} ({why})" for why, tasks in named.items())
     names = " ".join(shlex.quote(R.cmd_path(f)) for f, _, _ in folders)
     command = command or f"python benchmarks/report.py {names}" + (f" --final-evals {final_evals}" if final_evals else "")
+    ks = sorted({final_k(len(r.series(SCORE)[1])) for r in runs if r.series(SCORE)[1]}) or [1]
     final_text = (f"the final K = {final_evals} evaluations of every seed (all of them where a run has fewer)"
-                  if final_evals else f"the final K evaluations of every seed, {FINAL_RULE}")
+                  if final_evals else f"the final K evaluations of every seed, {FINAL_RULE}; here K = {ks[0]}"
+                  + (f"–{ks[-1]}" if len(ks) > 1 else ""))
     long_note = f" (and {len(extra)} for the past-{fmt_steps(LONG_AFTER)} section only)" if extra else ""
     sec = {"written": [f"Written by `{command}` from {len(runs)} run folders in {len(folders)} folder(s){long_note}."]}
     sec["table1"] = ["## Table 1: normalised score", "", *table1(rows, cells, levels), "", wrap(

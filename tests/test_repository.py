@@ -241,8 +241,10 @@ def test_readme_cost_table_is_what_the_committed_studies_measured():
                                     + [os.path.join(ROOT, "docs", "results", "history", "walker2d-ER7-s0-bear")])
     speeds = {RP.VARIANTS[s].name: u for s, (_, u) in RR.speeds(folders).items()}
     assert readme_cost_column() == {name: round(10_000 / u) for name, u in speeds.items()}
-    assert {RP.VARIANTS[s].name: u for s, u in RP.MEASURED_UPDATES_PER_S.items()} == \
-        {name: round(u) for name, u in speeds.items()}
+    measured = {s: u for s, u in RP.MEASURED_UPDATES_PER_S.items() if not RP.VARIANTS[s].top_percent}
+    assert {RP.VARIANTS[s].name: u for s, u in measured.items()} == {name: round(u) for name, u in speeds.items()}
+    # %BC and %TD3+BC are not timed apart: the same update on fewer transitions, estimated at BC's and TD3+BC's rate
+    assert (RP.MEASURED_UPDATES_PER_S["pct_bc"], RP.MEASURED_UPDATES_PER_S["pct_td3bc"]) == (measured["bc"], measured["td3bc"])
 
 
 @pytest.mark.skipif(not os.path.exists(os.path.join(ROOT, ".git")) or subprocess.run(

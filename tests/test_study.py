@@ -338,13 +338,13 @@ def test_report_of_the_tiny_study(tiny_study):
     assert rep.returncode == 0, rep.stderr
     md = (out / "report.md").read_text()
     # by hand: the default K of a run with 2 evaluations is 1 (a fifth, at least 1): the final evaluation
-    cells = []
-    for name in ("td3bc__hopper-ER5__s0", "td3bc_pp__hopper-ER5__s0"):
+    row = table1_cells(md)[("hopper", "ER5")]
+    for name, variant in (("td3bc__hopper-ER5__s0", "TD3+BC"), ("td3bc_pp__hopper-ER5__s0", "TD3BC++")):
         s = [r["eval/normalized_score"] for r in RR.read_progress(str(out / "runs" / name / "progress.csv"))]
         assert len(s) == 2
-        cells.append(f"{s[1]:.1f} ± 0.0")
-    assert f"| hopper | ER5 | {cells[0]} | {cells[1]} |" in md
-    assert "| Task | Setting | TD3+BC | TD3BC++ |" in md
+        assert row[variant].startswith(f"{s[1]:.1f} ± 0.0 (1) ")
+    assert row["BC"] == "not run · 15.8"  # not run here; the paper's value beside it
+    assert "| Task | Setting | BC | %BC | BEAR-QL | TD3+BC | %TD3+BC | BEAR++ | TD3BC++ |" in md
     assert "| TD3+BC | 1 |" in md and "| TD3BC++ | 1 |" in md  # measured speed, from study.json
 
 
@@ -373,8 +373,7 @@ def test_export_is_a_small_study_the_report_reads(tiny_study, tmp_path):
         assert (dest / "runs" / name / "progress.csv").read_bytes() == (out / "runs" / name / "progress.csv").read_bytes()
     a, _, _ = RR.build_report(str(out), plots=False, md_path=str(tmp_path / "a.md"))
     b, _, _ = RR.build_report(str(dest), plots=False, md_path=str(tmp_path / "b.md"))
-    table_of = lambda md: md.split("## Table 1", 1)[1].split("## Figures", 1)[0]  # noqa: E731
-    assert table_of(a) == table_of(b)
+    assert table1_cells(a) == table1_cells(b)
     assert "| TD3+BC | 1 |" in b  # the wall clocks, found inside the moved folder
     again = run_cli("report.py", str(out), "--export", str(dest))
     assert again.returncode == 2 and "exists and is not empty" in again.stderr and len(again.stderr.splitlines()) == 1
@@ -445,12 +444,11 @@ def test_report_over_several_studies(tmp_path):
     pooled = [10, 20, 30, 40, 50, 20]  # the final 3 of each seed, from both studies
     mean = sum(pooled) / 6
     std = (sum((v - mean) ** 2 for v in pooled) / 6) ** 0.5
-    t1 = section_rows(md, "Table 1")
-    assert t1[("walker2d", "ER5")] == [f"{mean:.1f} ± {std:.1f}", "—", "—"]  # the last column: the expert
-    assert t1[("walker2d", "ER7")] == ["—", "65.0 ± 5.0", "—"]
-    assert t1[("walker2d", "ER7, paper")] == ["19.6 ± 23.0", "100.2 ± 9.0", ""]  # the paper's Table 1
-    assert ("walker2d", "ER5, paper") not in t1  # 5k updates: far shorter than the paper's 1M
-    assert section_rows(md, "Runs found")[("walker2d", "ER5")][0] == "2 · 3k–5k"  # seed 1 has 3 evaluations
+    t1 = table1_cells(md)
+    # no expert level (no expert policy file, no dataset): holds and partial cannot be told apart, and it says so
+    assert t1[("walker2d", "ER5")]["TD3+BC"] == f"{mean:.1f} ± {std:.1f} (2) fails · 8.6"  # two seeds, pooled
+    assert t1[("walker2d", "ER7")]["TD3BC++"] == "65.0 ± 5.0 (1) no expert level · 100.2"
+    assert t1[("walker2d", "ER7")]["TD3+BC"] == "not run · 19.6"
     write_run(tmp_path / "c", "td3bc__walker2d-ER5__s0", [1, 2])
     with pytest.raises(RP.UsageError, match="is in both"):
         RR.build_report([str(a), str(tmp_path / "c")], plots=False)
@@ -510,85 +508,171 @@ def hand_study(tmp_path):
     return study
 
 
-def section_rows(md, heading):
-    """{(task, setting): [cells]} of the table under `## heading`."""
-    part = md.split(f"## {heading}", 1)[1].split("\n## ", 1)[0]
-    rows = {}
-    for line in part.splitlines():
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if line.startswith("| ") and cells[0] not in ("Task",):
-            rows[(cells[0], cells[1])] = cells[2:]
-    return rows
+def table1_cells(md):
+    """{(task, setting): {column: cell}} of Table 1, the Total row under ("Total", "")."""
+    part = md.split("## Table 1", 1)[1].split("\n\n", 2)[1]
+    head, _, *body = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in part.splitlines()]
+    return {("Total", "") if r[0] == "**Total**" else (r[0], r[1]): dict(zip(head[2:], r[2:])) for r in body}
 
 
-def test_the_papers_two_claims_cell_by_cell_by_hand(tmp_path):
-    """The section that checks both of the paper's claims (TD3BC++ holds where TD3+BC fails; GP and CR cost
-    nothing where TD3+BC holds), each verdict worked out by hand from the scores below: final K = 3, expert
-    level 84.7, holds = score >= 74.7 and no seed falls (a 3-evaluation stretch > 30 points below an earlier
-    3-evaluation plateau), fails = score < 50."""
+def test_table1_the_papers_seven_columns_totals_and_verdicts_by_hand(tmp_path):
+    """Table 1 as the paper lays it out: per cell our score (mean ± population std over the final K = 3 of every
+    seed, the seeds in brackets), the verdict against the one expert level of the task (84.7 here: holds =
+    score >= 74.7 and no seed falls, i.e. no 3-evaluation stretch > 30 points below an earlier 3-evaluation
+    plateau; fails = score < 50; partial otherwise) and the paper's value; a Total row with each ++ variant's
+    change against its base. Every number below is worked out by hand."""
     study = tmp_path / "grid"
     write_run(study, "td3bc__hopper-ER1__s0", [80, 82, 84, 83, 85])  # final 84.0: holds
-    write_run(study, "td3bc_pp__hopper-ER1__s0", [80, 81, 82, 80, 81])  # 81.0: holds, 3.0 below: costs nothing
+    write_run(study, "td3bc_pp__hopper-ER1__s0", [80, 81, 82, 80, 81])  # 81.0: holds, 3 below: costs nothing
     write_run(study, "td3bc__hopper-ER3__s0", [90, 90, 90, 20, 20, 20])  # 20.0 < 50: fails
     write_run(study, "td3bc_pp__hopper-ER3__s0", [85] * 6)
     write_run(study, "td3bc__hopper-ER5__s0", [85, 85, 85, 40, 40, 40, 80, 80, 80])  # fell 45 points, ends at 80
     write_run(study, "td3bc_pp__hopper-ER5__s0", [80] * 9)
     write_run(study, "td3bc__hopper-ER7__s0", [70] * 5)  # 70 < 74.7: partial
-    write_run(study, "td3bc_pp__hopper-ER7__s0", [65] * 5)  # partial, 5 below, both below 74.7: open
+    write_run(study, "td3bc_pp__hopper-ER7__s0", [65, 65, 60, 70, 65])  # {60, 70, 65}: 65.0 ± 4.1, partial
+    write_run(study, "td3bc_pp__hopper-ER7__s1", [55] * 5)  # pooled with seed 0's 3: 60.0 ± sqrt(200 / 6) = 5.8
+    write_run(study, "bc__hopper-ER7__s0", [5, 9, 10, 11])  # 10.0 ± 0.8: fails
     write_run(study, "td3bc__hopper-EM__s0", [90] * 5)
-    write_run(study, "td3bc_pp__hopper-EM__s0", [80] * 5)  # holds but 10 below TD3+BC: open (against the paper)
+    write_run(study, "td3bc_pp__hopper-EM__s0", [80] * 5)  # holds, 10 below TD3+BC
     write_run(study, "td3bc__hopper-ER0__s0", [85] * 5)
-    write_run(study, "td3bc_pp__hopper-ER0__s0", [85] * 3, done=False)
-    write_run(study, "td3bc__hopper-ER4__s0", [85] * 5)  # not a cell of the paper's table: no row
-    write_run(study, "td3bc__walker2d-ER1__s0", [], done=False)  # started, not evaluated yet
+    write_run(study, "td3bc_pp__hopper-ER0__s0", [85] * 3, done=False)  # unfinished: running
+    write_run(study, "bear_ql__hopper-ER3__s0", [40] * 3)
+    write_run(study, "bear_pp__hopper-ER3__s0", [80] * 3)
     md, _, _ = RR.build_report(str(study), final_evals=3, plots=False, expert_levels={"hopper": 84.7})
-    rows = section_rows(md, "The paper's two claims")
-    verdict = {k: v[-1] for k, v in rows.items()}
-    assert verdict[("hopper", "ER1")] == "**TD3BC++ ≥ TD3+BC − 5**: GP and CR cost nothing"
-    assert verdict[("hopper", "ER3")] == "**TD3+BC fails, TD3BC++ holds**"
-    assert verdict[("hopper", "ER5")] == "**TD3+BC falls, TD3BC++ holds**"
-    assert verdict[("hopper", "ER7")] == "neither holds (TD3+BC partial, TD3BC++ partial; TD3BC++ -5.0) — *open: seeds 1–2*"
-    assert verdict[("hopper", "EM")] == "both hold; TD3BC++ 10.0 points below TD3+BC — *open: seeds 1–2*"
-    assert verdict[("hopper", "Expert")] == "pending (a run is unfinished)"
-    assert ("hopper", "ER4") not in rows
-    assert rows[("walker2d", "ER1")][3:5] == ["(running)", "—"]
-    assert rows[("walker2d", "ER1")][-1] == "pending (a run is unfinished)"
-    assert rows[("hopper", "ER3")][:6] == ["1 · 6k / 1 · 6k", "112.1 ± 0.2", "112.2 ± 0.2", "20.0 ± 0.0 (fails)",
-                                           "85.0 ± 0.0 (holds)", "84.7"]
-    assert "Open: hopper EM, hopper ER7." in md  # in Table 1 order
-    assert ("hopper", "Expert") in section_rows(md, "Table 1: normalised score")  # ER0 is the paper's Expert row
+    t1 = table1_cells(md)
+    assert list(t1) == [("hopper", s) for s in ("Expert", "EM", "ER1", "ER3", "ER5", "ER7")] + [("Total", "")]
+    assert t1[("hopper", "ER1")]["TD3+BC"] == "84.0 ± 0.8 (1) holds · 112.2"
+    assert t1[("hopper", "ER3")]["TD3+BC"] == "20.0 ± 0.0 (1) fails · 112.1"
+    assert t1[("hopper", "ER5")]["TD3+BC"] == "80.0 ± 0.0 (1) falls · 112.2"
+    assert t1[("hopper", "ER7")]["TD3BC++"] == "60.0 ± 5.8 (2) partial · 112.1"
+    assert t1[("hopper", "ER7")]["BC"] == "10.0 ± 0.8 (1) fails · 9.6"
+    assert t1[("hopper", "ER3")]["BEAR++"] == "80.0 ± 0.0 (1) holds · 104.8"
+    assert t1[("hopper", "Expert")]["TD3BC++"] == "85.0 ± 0.0 (1) running · 112.3"
+    assert t1[("hopper", "ER1")]["%BC"] == "not run · 104.5"
+    # on Expert %TD3+BC is TD3+BC run for run (X = 100): the TD3+BC cell, marked; %BC has no BC run to show
+    assert t1[("hopper", "Expert")]["%TD3+BC"] == "85.0 ± 0.0 (1) holds, = TD3+BC · 112.3"
+    assert t1[("hopper", "Expert")]["%BC"] == "not run · 111.8"
+    # Total: ours over the cells run; TD3+BC 85 + 90 + 84 + 20 + 80 + 70 = 429; TD3BC++ 85 + 80 + 81 + 85 + 80 +
+    # 60 = 471, +9.8 %; BEAR-QL 40 and BEAR++ 80 on one cell, +100 %; the paper's sums over these six rows
+    total = t1[("Total", "")]
+    assert total["TD3+BC"] == "429.0 · 672.7"
+    assert total["TD3BC++"] == "471.0 (+9.8 %) · 673.2 (+0.1 %)"
+    assert total["BEAR++"] == "80.0 (1 of 6 cells; +100.0 % there) · 575.9 (+55.6 %)"  # 575.9 / 370.1
+    assert total["%BC"] == "not run · 273.4"
+    assert "Expert level: hopper 84.7 (given with --expert-level)." in " ".join(md.split())
+
+
+def test_the_papers_two_claims_cell_by_cell_by_hand(tmp_path):
+    """The section that checks both of the paper's claims (TD3BC++ holds where TD3+BC fails; GP and CR cost
+    nothing, TD3BC++ >= TD3+BC - 5, where TD3+BC holds), from the verdicts of Table 1 (rules as above)."""
+    study = tmp_path / "grid"
+    write_run(study, "td3bc__hopper-ER1__s0", [80, 82, 84, 83, 85])  # holds
+    write_run(study, "td3bc_pp__hopper-ER1__s0", [80, 81, 82, 80, 81])  # holds, 3.0 below
+    write_run(study, "td3bc__hopper-ER3__s0", [90, 90, 90, 20, 20, 20])  # fails
+    write_run(study, "td3bc_pp__hopper-ER3__s0", [85] * 6)
+    write_run(study, "td3bc__hopper-ER5__s0", [85, 85, 85, 40, 40, 40, 80, 80, 80])  # falls
+    write_run(study, "td3bc_pp__hopper-ER5__s0", [80] * 9)
+    write_run(study, "td3bc__hopper-ER7__s0", [70] * 5)  # partial
+    write_run(study, "td3bc_pp__hopper-ER7__s0", [65] * 5)  # partial
+    write_run(study, "td3bc__hopper-EM__s0", [90] * 5)
+    write_run(study, "td3bc_pp__hopper-EM__s0", [80] * 5)  # both hold, TD3BC++ 10 below
+    write_run(study, "td3bc__hopper-ER0__s0", [85] * 5)
+    write_run(study, "td3bc_pp__hopper-ER0__s0", [85] * 3, done=False)  # running: no verdict yet
+    write_run(study, "bear_ql__hopper-ER3__s0", [40] * 3)  # fails
+    write_run(study, "bear_pp__hopper-ER3__s0", [80] * 3)  # holds
+    md, _, _ = RR.build_report(str(study), final_evals=3, plots=False, expert_levels={"hopper": 84.7})
+    part = " ".join(md.split("## The paper's two claims", 1)[1].split("\n## ", 1)[0].split())
+    assert ("Verdicts per column: BEAR-QL fails 1; TD3+BC holds 3, partial 1, falls 1, fails 1; BEAR++ holds 1; "
+            "TD3BC++ holds 4, partial 1.") in part
+    for line in ("- TD3+BC fails, TD3BC++ holds: 1 (hopper ER3)", "- TD3+BC falls, TD3BC++ holds: 1 (hopper ER5)",
+                 "- both hold, TD3BC++ ≥ TD3+BC − 5: 1 (hopper ER1)", "- both hold, TD3BC++ lower: 1 (hopper EM)",
+                 "- neither holds: 1 (hopper ER7)", "- BEAR-QL fails, BEAR++ holds: 1 (hopper ER3)"):
+        assert line in part
+    assert "hopper Expert" not in part  # a run is unfinished
+
+
+def test_a_new_folder_of_runs_is_one_more_entry_and_fills_only_missing_cells(tmp_path):
+    """The results page's command lists its folders; a folder given with --fill gives only the cells (task,
+    setting, variant) no folder before it has. A fake baselines grid: its BC run of a cell the study already has
+    is left out (the study's seeds make that cell), its %BC and %TD3+BC runs are read (the names and config.json
+    of reproduce.py's pct_bc / pct_td3bc), and the cells it lacks stay "not run"."""
+    study, base = tmp_path / "studies" / "walker2d-ER5", tmp_path / "baselines"
+    write_run(study, "bc__walker2d-ER5__s0", [2, 3, 4])
+    write_run(study, "bc__walker2d-ER5__s1", [4, 5, 6])
+    write_run(study, "td3bc__walker2d-ER0__s0", [90, 91, 92])
+    write_run(base, "bc__walker2d-ER5__s0", [50, 60, 70])  # the same cell at another horizon: left out
+    write_run(base, "bc__walker2d-ER1__s0", [10, 20, 30])
+    write_run(base, "pct_bc__walker2d-ER5__s0", [6, 7, 8])
+    write_run(base, "pct_td3bc__walker2d-ER5__s0", [30, 40, 50])
+    for name, algo in (("pct_bc__walker2d-ER5__s0", "%BC"), ("pct_td3bc__walker2d-ER5__s0", "%TD3+BC")):
+        (base / "runs" / name / "config.json").write_text(json.dumps({"algo": algo, "seed": 0}))
+    md_path = tmp_path / "r.md"
+    res = run_cli("report.py", str(study), "--fill", str(base), "--no-plots", "--md", str(md_path), "--final-evals", "1",
+                  "--expert-level", "walker2d=85.2")
+    assert res.returncode == 0, res.stderr
+    assert "1 run(s) left out, their cells come from the folders before it" in res.stderr
+    t1 = table1_cells(md_path.read_text())
+    assert t1[("walker2d", "ER5")]["BC"] == "5.0 ± 1.0 (2) fails · 1.0"  # the study's two seeds, not the fill's
+    assert t1[("walker2d", "ER5")]["%BC"] == "8.0 ± 0.0 (1) fails · 1.2"
+    assert t1[("walker2d", "ER5")]["%TD3+BC"] == "50.0 ± 0.0 (1) partial · 19.9"
+    assert t1[("walker2d", "ER1")]["BC"] == "30.0 ± 0.0 (1) fails · 7.1"
+    assert t1[("walker2d", "ER1")]["%BC"] == "not run · 2.6"
+    assert t1[("walker2d", "Expert")]["%TD3+BC"] == "92.0 ± 0.0 (1) holds, = TD3+BC · 101.3"
+    assert t1[("walker2d", "Expert")]["%BC"] == "not run · 60.9"  # no BC run on Expert to stand for it
+    # without the fill folder every baseline cell of the grid is "not run"
+    md, _, _ = RR.build_report([str(study)], final_evals=1, plots=False, md_path=str(tmp_path / "s.md"))
+    assert table1_cells(md)[("walker2d", "ER5")]["%TD3+BC"] == "not run · 19.9"
+    with pytest.raises(RP.UsageError, match="is in both"):  # pooled folders still may not share a run
+        RR.build_report([str(study), str(base)], plots=False, md_path=str(tmp_path / "t.md"))
+
+
+def test_the_papers_table_is_its_table_1():
+    """PAPER holds the paper's Table 1 (MuJoCo, its seven columns of ours): each column sums to the paper's Total
+    row (BEAR-QL and %TD3+BC to 952.3 and 561.9, where the paper prints 952.1 and 561.8), and the totals give the
+    paper's +21.6 % (TD3BC++ over TD3+BC) and +78.3 % (BEAR++ over BEAR-QL)."""
+    cells = [(t, s) for t in ("walker2d", "hopper", "halfcheetah") for s in ("ER0", "EM", "ER1", "ER3", "ER5", "ER7")]
+    sums = {v: round(sum(RR.PAPER[(t, s, v)] for t, s in cells), 1) for v in RR.COLUMNS}
+    assert sums == {"bc": 796.2, "pct_bc": 704.1, "bear_ql": 952.3, "td3bc": 1577.8, "pct_td3bc": 561.9,
+                    "bear_pp": 1697.9, "td3bc_pp": 1918.5}
+    assert round(100 * (sums["td3bc_pp"] / sums["td3bc"] - 1), 1) == 21.6
+    assert round(100 * (sums["bear_pp"] / sums["bear_ql"] - 1), 1) == 78.3
+    assert len(RR.PAPER) == 18 * 7
+
+
+def test_the_results_page_opens_with_table1_and_names_one_expert_level_per_task():
+    """docs/results.md: at most 300 lines, Table 1 with the seven columns and its Total row in the first 40 lines,
+    and one expert level per task, the one every verdict uses (the Expert files' own scores)."""
+    with open(os.path.join(ROOT, "docs", "results.md")) as f:
+        page = f.read()
+    lines = page.splitlines()
+    assert len(lines) <= 300
+    head = "| Task | Setting | BC | %BC | BEAR-QL | TD3+BC | %TD3+BC | BEAR++ | TD3BC++ |"
+    assert head in lines[:40] and any(ln.startswith("| **Total** | 18 cells |") for ln in lines[:40])
+    total = table1_cells(page)[("Total", "")]
+    assert total["TD3+BC"].startswith("948.3 · ") and total["TD3BC++"].startswith("1,402.6 (+47.9 %) · 1,918.5 (+21.6 %)")
+    flat = " ".join(page.split())
+    assert "Expert level: walker2d 85.2, hopper 84.7, halfcheetah 76.0 (given with --expert-level)." in flat
+    prose = " ".join(ln for ln in lines if not ln.startswith("|"))  # the tables hold scores, the prose the levels
+    for other in ("89.1", "85.9", "81.4", "84.4", "86.1"):  # the experts' held-out scores, the datasets' expert parts
+        assert other not in prose, other
 
 
 def test_report_table_by_hand(hand_study):
-    md, _, notes = RR.build_report(str(hand_study), final_evals=3, plots=False, expert_scores={"walker2d": 100.0})
-    assert "| Task | Setting | TD3+BC | TD3BC++ | BEAR-QL | Expert |" in md
-    t1 = section_rows(md, "Table 1")
+    md, _, notes = RR.build_report(str(hand_study), final_evals=3, plots=False, expert_levels={"walker2d": 100.0})
+    t1 = table1_cells(md)
     # TD3+BC ER5, final 3 of each seed: {10, 20, 30} and {30, 10, 20} -> mean 20, std sqrt(400/6) = 8.165
-    # TD3BC++ ER5, one seed: {90, 95, 100} -> 95, sqrt(50/3) = 4.08; TD3+BC ER7 has 2 < 3 evals: {10, 12} -> 11, 1
-    assert t1[("walker2d", "ER5")] == ["20.0 ± 8.2", "95.0 ± 4.1", "—", "100.0"]
-    assert t1[("walker2d", "ER7")] == ["11.0 ± 1.0", "—", "—", "100.0"]
-    # runs of 5k and 2k updates: no row of the paper's 1M-update Table 1, and the page says why
-    assert list(t1) == [("walker2d", "ER5"), ("walker2d", "ER7")]
-    assert "left out here: walker2d ER5 (5k updates), walker2d ER7 (2k updates)." in md
-    # peak of the seed mean: TD3+BC ER5 (25, 75, 20, 15, 25) -> 75 at update 2000
-    assert section_rows(md, "Peak score")[("walker2d", "ER5")] == ["75.0 @ 2k", "100.0 @ 5k", "—"]
-    assert section_rows(md, "Runs found")[("walker2d", "ER5")] == ["2 · 5k", "1 · 5k (1 unfinished)",
-                                                                    "0 · 0 (1 unfinished)"]
-    verdict = [ln for ln in md.splitlines() if ln.startswith("- **walker2d ER5**")][0]
-    # seed mean (25, 75, 20, 15, 25): three evaluations after the peak, the last two (15, 25) below 37.5
-    assert ("TD3+BC final 20.0 ± 8.2, peak 75.0 at update 2k: last two evaluations 15.0, 25.0, both below 50 % "
-            "of the peak → **collapse**") in verdict
-    assert "TD3BC++ final 95.0 ± 4.1: 5.0 points below the expert score 100.0" in verdict
-    assert "→ **within 10 points of it**; 75.0 points **above** TD3+BC" in verdict
-    verdict7 = [ln for ln in md.splitlines() if ln.startswith("- **walker2d ER7**")][0]
-    assert "peak 12.0 at update 2k: no collapse (the peak is among the last two evaluations" in verdict7
-    assert "TD3BC++: no evaluations" in verdict7
+    # TD3BC++ ER5, one seed, unfinished: {90, 95, 100} -> 95, sqrt(50/3) = 4.08; TD3+BC ER7 has 2 < 3 evals: 11 ± 1
+    assert t1[("walker2d", "ER5")]["TD3+BC"] == "20.0 ± 8.2 (2) fails · 8.6"
+    assert t1[("walker2d", "ER5")]["TD3BC++"] == "95.0 ± 4.1 (1) running · 104.4"
+    assert t1[("walker2d", "ER5")]["BEAR-QL"] == "running · 5.2"  # started, not evaluated yet
+    assert t1[("walker2d", "ER7")]["TD3+BC"] == "11.0 ± 1.0 (1) fails · 19.6"
+    assert t1[("walker2d", "ER7")]["TD3BC++"] == "not run · 100.2"
     assert any("scratch" in n for n in notes)
     # default K: a fifth of each run's 5 evaluations, at least 1 -> the last one: {30, 20} -> 25.0 ± 5.0
-    # (not the whole curves: K = 10 gave 32.0 ± 22.7)
+    # (not the whole curves: K = 10 gave 32.0 ± 22.7); no expert level to be found: said, not invented
     md_auto, _, _ = RR.build_report(str(hand_study), plots=False)
-    assert section_rows(md_auto, "Table 1")[("walker2d", "ER5")][0] == "25.0 ± 5.0"
-    assert "expert score unknown" in md_auto  # nothing to take it from: said, not invented
+    assert table1_cells(md_auto)[("walker2d", "ER5")]["TD3+BC"] == "25.0 ± 5.0 (2) fails · 8.6"
+    assert "no expert level found" in md_auto and "pass --expert-level TASK=SCORE" in " ".join(md_auto.split())
 
 
 def test_report_without_matplotlib(hand_study, monkeypatch):
@@ -596,7 +680,7 @@ def test_report_without_matplotlib(hand_study, monkeypatch):
     md, pngs, _ = RR.build_report(str(hand_study), final_evals=3)
     assert pngs == [] and not (hand_study / "plots").exists()
     assert "matplotlib is not installed. `pip install matplotlib`" in md
-    assert "| walker2d | ER5 | 20.0 ± 8.2 |" in md
+    assert table1_cells(md)[("walker2d", "ER5")]["TD3+BC"].startswith("20.0 ± 8.2 (2) ")
 
 
 def test_report_plots(hand_study, tmp_path):
@@ -604,13 +688,13 @@ def test_report_plots(hand_study, tmp_path):
     plots, md_path = tmp_path / "figs", tmp_path / "out" / "r.md"
     res = run_cli("report.py", str(hand_study), "--final-evals", "3", "--plots", str(plots), "--md", str(md_path))
     assert res.returncode == 0, res.stderr
-    want = ["curves_walker2d-ER5.png", "curves_walker2d-ER7.png", "gradnorm_walker2d-ER5.png",
-            "divergence_walker2d-ER5.png", "qhist_walker2d-ER5.png"]
-    assert sorted(os.listdir(plots)) == sorted(want)  # ER7 has no diag columns: curves only
+    # one grid of curves per task, Figs. 3 and 4 over the cells with diagnostics (ER7 has none), Fig. 6
+    want = ["curves_walker2d.png", "gradnorm.png", "divergence.png", "qhist.png"]
+    assert sorted(os.listdir(plots)) == sorted(want)
     for name in want:
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = md_path.read_text()
-    assert "](../figs/qhist_walker2d-ER5.png)" in md and "](../figs/curves_walker2d-ER7.png)" in md
+    assert "](../figs/qhist.png)" in md and "](../figs/curves_walker2d.png)" in md
 
 
 def test_report_hist_settings(hand_study, tmp_path):
@@ -620,7 +704,7 @@ def test_report_hist_settings(hand_study, tmp_path):
     res = run_cli("report.py", str(hand_study), "--plots", str(plots), "--md", str(tmp_path / "r.md"),
                   "--hist-setting", "walker2d:ER7", "--hist-setting", "walker2d:ER5")
     assert res.returncode == 0, res.stderr
-    assert [n for n in os.listdir(plots) if n.startswith("qhist")] == ["qhist_walker2d-ER5.png"]
+    assert [n for n in os.listdir(plots) if n.startswith("qhist")] == ["qhist.png"]
     assert "note: no Q histogram for walker2d ER7: it needs q_values.npz of a TD3+BC run" in res.stderr
     res = run_cli("report.py", str(hand_study), "--no-plots", "--md", str(tmp_path / "r.md"),
                   "--hist-setting", "walker2d")
@@ -661,14 +745,12 @@ def test_expert_score_from_policy_file(tmp_path):
     torch.save({"format": "policy-v1", "eval_normalized": 97.5, "eval_pick": pick}, tmp_path / "expert.pt")
     cfg = {"dataset_metadata": {"sources": [{"role": "expert", "spec": f"policy:{tmp_path / 'expert.pt'}"}]}}
     run = RR.RunData("td3bc__walker2d-ER5__s0", "td3bc", "walker2d", "ER5", 0, str(tmp_path), [], cfg, True)
-    assert RR.expert_reference("walker2d", [run], {})["score"] is None
+    assert RR.expert_reference("walker2d", [run])["score"] is None
     held = dict(pick, normalized=93.25, episodes=50, seeds=[20000, 20049])
     torch.save({"format": "policy-v1", "eval_normalized": 97.5, "eval_pick": pick, "eval_heldout": held},
                tmp_path / "expert.pt")
-    ref = RR.expert_reference("walker2d", [run], {})
+    ref = RR.expert_reference("walker2d", [run])
     assert ref["score"] == 93.25 and "held-out evaluation, 50 episodes" in ref["label"] and "expert.pt" in ref["label"]
-    ref = RR.expert_reference("walker2d", [run], {"walker2d": 90.0})
-    assert (ref["score"], ref["label"]) == (90.0, "given with --expert-score")
 
 
 # ---------------------------------------------------------------- one study at a time, scale changes, Ctrl-C
@@ -801,7 +883,7 @@ def test_ray_ctrl_c_stops_the_children(tmp_path):
 def test_report_reads_plain_run_folders(tmp_path):
     runs = tmp_path / "runs"
     for i, (algo, seed, scores) in enumerate((("TD3+BC", 0, [20, 80, 10]), ("TD3BC++", 0, [50, 90, 95]),
-                                              ("TD3+BC", 1, [40, 60, 20]), ("%BC", 0, [1, 2]))):
+                                              ("TD3+BC", 1, [40, 60, 20]), ("%BC", 0, [1, 2]), ("CQL", 0, [3]))):
         run = runs / ("nested" if i == 2 else "") / f"expert-random-50__run{i}"  # found at any depth
         run.mkdir(parents=True)
         cfg = {"algo": algo, "seed": seed, "dataset_metadata": {"task": "walker2d", "ratio": 0.5,
@@ -812,15 +894,18 @@ def test_report_reads_plain_run_folders(tmp_path):
                                           + "".join(f"{1000 * (j + 1)},{v},{v} {v}\n" for j, v in enumerate(scores)))
     res = run_cli("report.py", str(runs), "--no-plots", "--md", str(tmp_path / "r.md"), "--final-evals", "3")
     assert res.returncode == 0, res.stderr
-    t1 = section_rows((tmp_path / "r.md").read_text(), "Table 1")
+    t1 = table1_cells((tmp_path / "r.md").read_text())[("walker2d", "ER5")]
     vals = [20, 80, 10, 40, 60, 20]
     mean = sum(vals) / 6
     std = (sum((v - mean) ** 2 for v in vals) / 6) ** 0.5
-    assert t1[("walker2d", "ER5")][:2] == [f"{mean:.1f} ± {std:.1f}", "78.3 ± 20.1"]  # {50, 90, 95}: population std 20.1
-    assert "ignored run folder" in res.stderr and "'%BC' is no Table 1 variant" in res.stderr
+    assert t1["TD3+BC"].startswith(f"{mean:.1f} ± {std:.1f} (2) ")
+    assert t1["TD3BC++"].startswith("78.3 ± 20.1 (1) ")  # {50, 90, 95}: population std 20.1
+    assert t1["%BC"].startswith("1.5 ± 0.5 (1) ")  # the percentile baseline is a column of the paper's table
+    assert "ignored run folder" in res.stderr and "'CQL' is no Table 1 variant" in res.stderr
     one = run_cli("report.py", str(runs / "expert-random-50__run1"), "--no-plots", "--md", str(tmp_path / "one.md"),
                   "--final-evals", "3")
-    assert one.returncode == 0 and "| walker2d | ER5 | 78.3 ± 20.1 |" in (tmp_path / "one.md").read_text()
+    assert one.returncode == 0
+    assert table1_cells((tmp_path / "one.md").read_text())[("walker2d", "ER5")]["TD3BC++"].startswith("78.3 ± 20.1 (1) ")
 
 
 def test_report_refuses_a_folder_without_runs(tmp_path):
@@ -828,18 +913,6 @@ def test_report_refuses_a_folder_without_runs(tmp_path):
     res = run_cli("report.py", str(tmp_path / "empty"), "--no-plots")
     assert res.returncode == 2 and res.stderr.startswith("error: no runs in") and len(res.stderr.splitlines()) == 1
     assert not (tmp_path / "empty" / "report.md").exists()
-
-
-def test_a_rising_curve_is_no_collapse(tmp_path):
-    write_run(tmp_path / "s", "td3bc__walker2d-ER5__s0", [-0.3, 11.9])
-    write_run(tmp_path / "s", "td3bc__walker2d-ER7__s0", [50, 60, 20, 40])  # the last two: not both below 30
-    write_run(tmp_path / "s", "td3bc__walker2d-ER3__s0", [50, 60, 20])  # one evaluation after the peak
-    md, _, _ = RR.build_report(str(tmp_path / "s"), plots=False)
-    lines = {ln.split("**")[1]: ln for ln in md.splitlines() if ln.startswith("- **")}
-    assert "collapse**" not in lines["walker2d ER5"] and "the peak is among the last two evaluations" in lines["walker2d ER5"]
-    assert "last two evaluations 20.0, 40.0, not both below 50 % of the peak → no collapse" in lines["walker2d ER7"]
-    assert "collapse**" not in lines["walker2d ER3"]
-    assert RR.COLLAPSE_RULE in md
 
 
 def test_default_final_evals_are_a_fifth_of_the_run():
@@ -856,33 +929,19 @@ def test_a_short_run_is_scored_by_its_end_not_its_whole_curve(tmp_path):
     res = run_cli("report.py", str(study), "--no-plots", "--md", str(tmp_path / "r.md"))
     assert res.returncode == 0, res.stderr
     md = (tmp_path / "r.md").read_text()
-    assert section_rows(md, "Table 1")[("walker2d", "ER3")][:2] == ["5.0 ± 0.0", "57.0 ± 0.0"]
-    assert "52.0 points **above** TD3+BC" in md
-    assert f"{RR.FINAL_RULE}; here K = 1," in md
+    row = table1_cells(md)[("walker2d", "ER3")]
+    assert (row["TD3+BC"].split(" (")[0], row["TD3BC++"].split(" (")[0]) == ("5.0 ± 0.0", "57.0 ± 0.0")
+    assert f"{RR.FINAL_RULE}; here K = 1," in " ".join(md.split())
     assert f"Written by `python benchmarks/report.py {study} --no-plots --md" in md  # no --final-evals added
     whole, _, _ = RR.build_report(str(study), final_evals=10, plots=False, md_path=str(tmp_path / "k10.md"))
-    assert section_rows(whole, "Table 1")[("walker2d", "ER3")][:2] == ["24.0 ± 15.9", "21.6 ± 22.9"]
+    row = table1_cells(whole)[("walker2d", "ER3")]
+    assert (row["TD3+BC"].split(" (")[0], row["TD3BC++"].split(" (")[0]) == ("24.0 ± 15.9", "21.6 ± 22.9")
     # each seed its own K: 10 evaluations -> the last 2 (40, 60), 5 -> the last 1 (80); pooled 60.0 ± 16.3
     write_run(study, "td3bc__walker2d-ER5__s0", [0] * 8 + [40, 60])
     write_run(study, "td3bc__walker2d-ER5__s1", [1, 2, 3, 4, 80])
     md, _, _ = RR.build_report(str(study), plots=False, md_path=str(tmp_path / "r2.md"))
-    assert section_rows(md, "Table 1")[("walker2d", "ER5")][0] == "60.0 ± 16.3"
+    assert table1_cells(md)[("walker2d", "ER5")]["TD3+BC"].startswith("60.0 ± 16.3 (2) ")
     assert "here K = 1–2," in md
-
-
-def test_paper_rows_only_for_settings_run_near_the_papers_length(tmp_path):
-    # the paper's Table 1 is after 1M updates: its row is shown where a setting's longest run reached 100k
-    study = tmp_path / "s"
-    write_run(study, "td3bc__walker2d-ER3__s0", [1, 2, 3, 4, 5], step=19_800)  # 99k
-    write_run(study, "td3bc__walker2d-ER5__s0", [1, 2, 3, 4, 5], step=20_000)  # 100k
-    write_run(study, "td3bc__walker2d-ER7__s0", [1, 2], step=1000)  # 2k, but its other seed reached 150k
-    write_run(study, "td3bc__walker2d-ER7__s1", [1, 2, 3], step=50_000)
-    md, _, _ = RR.build_report(str(study), plots=False, md_path=str(tmp_path / "r.md"))
-    t1 = section_rows(md, "Table 1")
-    assert list(t1) == [("walker2d", "ER3"), ("walker2d", "ER5"), ("walker2d", "ER5, paper"), ("walker2d", "ER7"),
-                        ("walker2d", "ER7, paper")]
-    assert t1[("walker2d", "ER5, paper")] == ["8.6 ± 16.3", ""]
-    assert "left out here: walker2d ER3 (99k updates)." in md
 
 
 def figure_texts(monkeypatch):
@@ -911,21 +970,21 @@ def test_one_seed_is_drawn_as_one_seed(tmp_path, monkeypatch):
     write_run(study, "td3bc__walker2d-ER5__s0", [20, 80, 10, 20, 30], q=True)
     write_run(study, "td3bc_pp__walker2d-ER5__s0", [20, 60, 90, 95, 100], q=True)
     md, _, _ = RR.build_report(str(study), md_path=str(tmp_path / "one.md"), plot_dir=str(tmp_path / "p1"))
-    assert set(seen) == {"curves_walker2d-ER5.png", "gradnorm_walker2d-ER5.png", "divergence_walker2d-ER5.png",
-                         "qhist_walker2d-ER5.png"}
+    assert set(seen) == {"curves_walker2d.png", "gradnorm.png", "divergence.png", "qhist.png"}
     for name, (words, bands) in seen.items():
         assert bands == 0 and "min–max" not in words and "mean over seeds" not in words, (name, words)
-    assert "walker2d ER5: one seed each" in seen["curves_walker2d-ER5.png"][0]
-    assert "TD3+BC (1 seed)" in seen["curves_walker2d-ER5.png"][0]
-    assert "min–max" not in md and "mean over seeds" not in md and "normalised score per evaluation; one seed each" in md
+    assert "walker2d ER5: one seed each" in seen["curves_walker2d.png"][0]
+    assert "TD3+BC (1 seed)" in seen["curves_walker2d.png"][0]
+    flat = " ".join(md.split())
+    assert "min–max" not in flat and "mean over seeds" not in flat and "normalised score per evaluation; one seed each" in flat
     seen.clear()
     write_run(study, "td3bc__walker2d-ER5__s1", [30, 70, 30, 10, 20], q=True)
     md, _, _ = RR.build_report(str(study), md_path=str(tmp_path / "two.md"), plot_dir=str(tmp_path / "p2"))
-    words, bands = seen["curves_walker2d-ER5.png"]
+    words, bands = seen["curves_walker2d.png"]
     assert bands == 1 and "mean over seeds, min–max shaded" in words  # TD3+BC's two seeds; TD3BC++ has one
-    assert "band: min–max over seeds (none for one seed)" in md
-    words, bands = seen["qhist_walker2d-ER5.png"]
-    assert bands == 2 and "mean Q (2 seeds, min–max shaded)" in words and "mean Q (1 seed)" in words
+    assert "band: min–max over seeds (none for one seed)" in " ".join(md.split())
+    words, bands = seen["qhist.png"]  # mean Q of expert and non-expert actions: TD3+BC's two bands
+    assert bands == 2 and "TD3+BC, expert a (2 seeds)" in words and "TD3BC++, non-expert a (1 seed)" in words
 
 
 def test_past_150k_figure_has_no_band_for_one_seed(tmp_path, monkeypatch):
@@ -946,14 +1005,14 @@ def test_divergence_figure_says_cr_diverges_on_non_expert_states_by_design(tmp_p
     write_run(study, "td3bc_pp__walker2d-ER5__s0", [20, 60, 90])
     md, _, _ = RR.build_report(str(study), md_path=str(tmp_path / "r.md"), plot_dir=str(tmp_path / "p"))
     note = "TD3BC++ diverging more on non-expert states than TD3+BC is CR's intended effect"
-    assert note in seen["divergence_walker2d-ER5.png"][0]  # on the figure itself
+    assert note in seen["divergence.png"][0]  # on the figure itself
     caption = md.split("![Divergence on expert vs non-expert states", 1)[1].split("\n\n", 2)[1]
-    assert note in caption
-    assert note not in seen["gradnorm_walker2d-ER5.png"][0]
+    assert note in " ".join(caption.split())
+    assert note not in seen["gradnorm.png"][0]
     seen.clear()
     write_run(tmp_path / "base", "td3bc__walker2d-ER5__s0", [20, 80, 10])  # no CR variant: no such note
     RR.build_report(str(tmp_path / "base"), md_path=str(tmp_path / "b.md"), plot_dir=str(tmp_path / "pb"))
-    assert "intended effect" not in seen["divergence_walker2d-ER5.png"][0]
+    assert "intended effect" not in seen["divergence.png"][0]
 
 
 def test_plot_labels(tmp_path):
@@ -1036,7 +1095,7 @@ def test_a_tasks_datasets_take_their_expert_part_from_its_expert_file(tmp_path):
     # so the report finds the expert's held-out score for a run on such a file, without the dataset files
     _, runs, _ = RR.load_folders([str(out)])
     on_er3 = [r for r in runs if r.setting == "ER3"]
-    assert "held-out evaluation" in RR.expert_reference("hopper", on_er3, {}, read_datasets=False)["label"]
+    assert "held-out evaluation" in RR.expert_reference("hopper", on_er3, read_datasets=False)["label"]
 
 
 def test_an_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path):
@@ -1075,7 +1134,7 @@ def test_report_past_150k_section(tmp_path):
                                                     91, 90, 92, 91, 90, 92, 89, 90], step=10_000)
     md, _, _ = RR.build_report(str(study), plots=False)
     part = md.split("## Past 150k updates", 1)[1].split("\n## ", 1)[0].split("### At the fall", 1)[0]
-    assert RR.FALL_RULE in part
+    assert RR.FALL_RULE in " ".join(part.split())
     rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")[1:]]
             for ln in part.splitlines() if ln.startswith("| TD3BC++")}
     assert set(rows) == {"TD3BC++ walker2d ER7 s0", "TD3BC++ walker2d ER7 s2"}
@@ -1123,7 +1182,7 @@ def test_report_past_150k_diagnostics_at_the_fall_and_long_folders(tmp_path):
                                  (3600.0,) if i < 15 else (3600.0, 2399.0, 2401.0)) for i in range(16)])
     md, pngs, _ = RR.build_report(str(study), plots=False, long_folders=[str(long)])
     # Table 1 holds the study's run only: its score is the last of its 3 evaluations (default K = 1), 91.0
-    assert section_rows(md, "Table 1: normalised score")[("walker2d", "ER7")][0] == "91.0 ± 0.0"
+    assert table1_cells(md)[("walker2d", "ER7")]["TD3BC++"].startswith("91.0 ± 0.0 (1) ")
     part = md.split("## Past 150k updates", 1)[1].split("\n## ", 1)[0]
     table = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")[1:]]
              for ln in part.split("### At the fall", 1)[0].splitlines() if ln.startswith("| TD3BC++")}
