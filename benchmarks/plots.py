@@ -89,7 +89,7 @@ def _grid(keys, plt, width=5.0, height=3.4):
     return fig, out
 
 
-def plot_all(rows, cells_by_row, levels, plot_dir, curve, fmt_steps, hist_rows=None):
+def plot_all(rows, cells_by_row, levels, plot_dir, curve, fmt_steps, setting_key, hist_rows=None):
     """Write the PNGs: the learning curves of each task in one grid, Figs. 3 and 4 over every cell with their
     diagnostics, Fig. 6 for the chosen settings; returns [(title, path, caption)]. levels[task]: the expert
     level (the dotted line) or None."""
@@ -105,7 +105,10 @@ def plot_all(rows, cells_by_row, levels, plot_dir, curve, fmt_steps, hist_rows=N
     def save(fig, name, title, caption, legend=False):
         path = os.path.join(plot_dir, name)
         if legend:  # one legend for every panel, under them
-            got = {lab: h for ax in fig.axes for h, lab in zip(*ax.get_legend_handles_labels())}
+            got = {}
+            for ax in fig.axes:
+                for h, lab in zip(*ax.get_legend_handles_labels()):
+                    got.setdefault(lab, h)  # the first: a solid line
             fig.legend(list(got.values()), list(got), loc="lower center", ncol=len(got), fontsize=8)
         fig.tight_layout(rect=(0, 0.06 if legend else 0, 1, 1))
         fig.savefig(path, dpi=90)
@@ -171,7 +174,7 @@ def plot_all(rows, cells_by_row, levels, plot_dir, curve, fmt_steps, hist_rows=N
         save(fig, name, title, f"{what}; " + ("mean over seeds" if several(drawn) else "one seed each")
              + "; solid: non-expert states, dashed: expert states; log scale" + (f"; {note}" if note else ""), True)
 
-    picks = [p for p in (hist_choice(rows, cells_by_row, r, setting_key_of(rows)) for r in (hist_rows or [None])) if p]
+    picks = [p for p in (hist_choice(rows, cells_by_row, r, setting_key) for r in (hist_rows or [None])) if p]
     picks = list({p[0]: p for p in picks}.values())
     if picks:
         fig, axes = _grid([[(row, 0), (row, 1), (row, 2)] for row, _ in picks], plt, 4.6, 3.3)
@@ -208,14 +211,6 @@ def plot_all(rows, cells_by_row, levels, plot_dir, curve, fmt_steps, hist_rows=N
              + (" (band: min–max over seeds)" if any(len(cells_by_row[row][s].seeds) > 1 for row, p in picks for s in p)
                 else ""))
     return made
-
-
-def setting_key_of(rows):
-    """The order of settings by their random share, for hist_choice (EM first, then ER0 ... ER7 by name)."""
-    def key(setting):
-        digits = "".join(c for c in setting if c.isdigit() or c == ".")
-        return (0.05 if setting.upper() == "EM" else float(digits) / 10 if digits else -1.0)
-    return key
 
 
 def plot_long(groups, experts, plot_dir, long_after, until, curve):

@@ -720,7 +720,7 @@ def build_report(folders, final_evals=None, md_path=None, plot_dir=None, hist_ro
         sec["figures"].append(msg)
         notes.append(msg)
     else:
-        made = P.plot_all(rows, cells, levels, plot_dir, curve, fmt_steps, hist_rows)
+        made = P.plot_all(rows, cells, levels, plot_dir, curve, fmt_steps, setting_key, hist_rows)
         drawn = {t for t, _, _ in made}
         notes += [f"no Q histogram for {t} {s}: it needs q_values.npz of a TD3+BC run and a TD3+BC+GP or TD3BC++ run "
                   f"(or BEAR-QL and BEAR++) of that setting; drop that --hist-setting or run them"
