@@ -15,16 +15,18 @@ Eq. 10 the gradient penalty, Eq. 12 the min-max weight W, Eq. 14 TD3+BC with con
 """
 import argparse
 import csv
-import io
 import json
 import math
 import os
+import platform
 import shlex
 import shutil
 import signal
+import subprocess
 import sys
 import threading
 import time
+from importlib.metadata import version
 
 import numpy as np
 import torch
@@ -42,22 +44,6 @@ PAPER_PRESETS = {"walker2d": (2.5, 1.0), "hopper": (2.5, 1.0), "halfcheetah": (2
 def parse_args(argv=None):
     p = ArgumentParser(description="TD3BC++ (TD3+BC + gradient penalty + constraint relaxation)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    g = p.add_argument_group("data and run")
-    g.add_argument("--dataset", type=str, default=None, help="contaminated-v1 .npz (make_contaminated.py)")
-    g.add_argument("--env-id", type=str, default=None, help="evaluation env; default: the dataset's metadata")
-    g.add_argument("--allow-env-mismatch", action="store_true",
-                   help="evaluate in an --env-id other than the dataset's (scores use that env's D4RL refs)")
-    g.add_argument("--run-name", type=str, default=None, help="default: <setting>__td3bc_pp__<seed>__<time>")
-    g.add_argument("--runs-dir", type=str, default="runs")
-    g.add_argument("--resume", type=str, default=None, help="RUN_DIR: continue it with its saved flags")
-    g.add_argument("--overwrite", action="store_true", help="start an existing --run-name again from scratch")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--device", type=str, default="auto", choices=["auto", "cpu", "cuda"])
-    g.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    g.add_argument("--top-percent", type=float, default=None,
-                   help="train on the X %% of transitions with the highest reward (%%BC, %%TD3+BC)")
-    g.add_argument("--diag-size", type=int, default=1000,
-                   help="held-out expert and non-expert transitions each, for the diag/ metrics")
     g = p.add_argument_group("TD3+BC (Fujimoto & Gu 2021)")
     g.add_argument("--total-updates", type=int, default=None,
                    help="default 1,000,000 (paper); with --resume: continue the run up to N updates")
@@ -87,6 +73,23 @@ def parse_args(argv=None):
                    help="critic-weighted constraint relaxation of the BC term (Eq. 14)")
     g.add_argument("--preset", type=str, default="none", choices=["none", "paper"],
                    help="paper: alpha and lambda_GP from paper Table 7 by task; explicit flags win")
+    g = p.add_argument_group("data and run")
+    g.add_argument("--dataset", type=str, default=None, help="contaminated-v1 .npz (make_contaminated.py); none: "
+                   "data/hopper-ER5-50k.npz, docs/lab.md's, built once from the bundled experts")
+    g.add_argument("--env-id", type=str, default=None, help="evaluation env; default: the dataset's metadata")
+    g.add_argument("--allow-env-mismatch", action="store_true",
+                   help="evaluate in an --env-id other than the dataset's (scores use that env's D4RL refs)")
+    g.add_argument("--run-name", type=str, default=None, help="default: <setting>__td3bc_pp__<seed>__<time>")
+    g.add_argument("--runs-dir", type=str, default="runs")
+    g.add_argument("--resume", type=str, default=None, help="RUN_DIR: continue it with the flags in its checkpoint")
+    g.add_argument("--overwrite", action="store_true", help="start an existing --run-name again from scratch")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--device", type=str, default="auto", choices=["auto", "cpu", "cuda"])
+    g.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    g.add_argument("--top-percent", type=float, default=None,
+                   help="train on the X %% of transitions with the highest reward (%%BC, %%TD3+BC)")
+    g.add_argument("--diag-size", type=int, default=1000,
+                   help="held-out expert and non-expert transitions each, for the diag/ metrics")
     g = p.add_argument_group("evaluation and logging")
     g.add_argument("--eval-every", type=int, default=5000)
     g.add_argument("--eval-episodes", type=int, default=10)
@@ -394,13 +397,10 @@ def main(argv=None):
 
 
 # ==============================================================================================
-# Infrastructure a reader can skip: errors, flag checks, the dataset, the run folder, checkpoints,
-# logging and signals. Skip it to read the method, but keep it in a copy that is to run: the parts
-# above call ten names defined below (ArgumentParser, UsageError, task_of, open_run, load_checkpoint,
-# save_checkpoint, save_policy, Logger, accumulate, StopOnSignal), and `python td3bc_pp.py` starts at
-# cli(), the last function. Sections 2-4 alone (networks, the update, evaluation) need only torch and
-# numpy. The blocks between "shared:" markers are identical in td3bc_pp.py and bear_pp.py
-# (tests/test_shared_blocks.py checks it); the rest is this script's own.
+# Infrastructure a reader can skip: flag and data checks, the run folder, checkpoints, logging and
+# signals. The method above calls ArgumentParser, UsageError, task_of, open_run, load_checkpoint,
+# save_checkpoint, save_policy, Logger, accumulate and StopOnSignal; `python td3bc_pp.py` starts at
+# cli(), the last function. Sections 2-4 alone (networks, the update, evaluation) need only torch.
 # ==============================================================================================
 def check_flags(args):
     positive = ["total_updates", "batch_size", "policy_freq", "gp_every", "gp_repeats", "eval_every", "threads",
@@ -419,14 +419,11 @@ CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
               "diag/q_expert_mean", "diag/q_nonexpert_mean",
               "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert", "eval/episode_returns"]
 POLICY_OUTPUT, POLICY_HEADS = "tanh", 1  # policy.pt: act_dim outputs; action = max_action * tanh(output)
-# Flags whose default differs from what runs made before the flag (or the default) existed did: those runs
-# resume with these values. --gp-closed-form became the default later; runs before it used double backward.
-LEGACY_DEFAULTS = {"gp_closed_form": False}
 
 
-# ---- shared: errors and checks ----------------------------------------------------------------
+# ---- shared: checks, the dataset, the run folder, checkpoints, logging, signals ---------------
 class UsageError(Exception):
-    """A problem the user can fix; the script prints it as one line and exits with code 2."""
+    """A problem the user can fix: cli() prints it as one line and exits with code 2."""
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -447,28 +444,45 @@ def check_numbers(args, positive, non_negative):
 
 def task_of(env_id):
     """'Walker2d-v5' -> 'walker2d', 'AdroitHandDoor-v1' -> 'door'."""
-    name = env_id.split("-")[0].lower()
-    return name[len("adroithand"):] if name.startswith("adroithand") else name
-# ---- end shared -------------------------------------------------------------------------------
+    return env_id.split("-")[0].lower().removeprefix("adroithand")
 
 
-# ---- shared: the dataset and the evaluation env -----------------------------------------------
 DATASET_KEYS = {"observations": np.float32, "actions": np.float32, "rewards": np.float32,
-                "next_observations": np.float32, "terminals": np.bool_, "timeouts": np.bool_,
-                "is_expert": np.bool_}
-# D4RL's reference scores, normalised score = 100 (R - min) / (max - min): make_contaminated.py writes
-# them into each dataset's metadata; this table serves an --env-id other than the dataset's.
+                "next_observations": np.float32, "terminals": np.bool_, "timeouts": np.bool_, "is_expert": np.bool_}
+# D4RL's reference scores, normalised score = 100 (R - min) / (max - min): make_contaminated.py writes them
+# into each dataset's metadata; this table serves an --env-id other than the dataset's.
 D4RL_REF_SCORES = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0),
                    "walker2d": (1.629008, 4592.3), "door": (-56.512833, 2880.5693087298737),
                    "hammer": (-274.856578, 12794.134825156867), "pen": (96.262799, 3076.8331017826877),
                    "relocate": (-6.425911, 4233.877797728884)}
+LOCK_FILE = "run.lock"  # in each run folder: the pid of the process writing it (claim_run_dir)
+DEFAULT_DATASET = ("hopper", "ER5", 50_000)  # with no --dataset: docs/lab.md Part 1's, built once under data/
+
+
+def default_dataset():
+    """No --dataset: data/hopper-ER5-50k.npz, built once from the bundled experts by make_contaminated.py
+    (which has to sit beside this file), then reused."""
+    (task, setting, size), tool = DEFAULT_DATASET, os.path.join(os.path.dirname(__file__), "make_contaminated.py")
+    path = f"data/{task}-{setting}-{size // 1000}k.npz"
+    if not os.path.isfile(path) and not os.path.isfile(tool):
+        raise UsageError("pass --dataset PATH (a contaminated-v1 .npz, docs/datasets.md): without it this script "
+                         "builds one with make_contaminated.py, which is not beside it")
+    print("no --dataset: " + (f"using {path}, built before" if os.path.isfile(path) else f"building {path} ({task} "
+          f"{setting}, {size} transitions from the bundled experts) once; later runs reuse it"), flush=True)
+    if not os.path.isfile(path):
+        build = subprocess.run([sys.executable, tool, "--paper", task, setting, "--local", "--size", str(size),
+                                "--out", path], capture_output=True, text=True)
+        if build.returncode != 0:
+            raise UsageError(f"building {path} failed ({(build.stderr.strip() or '?').splitlines()[-1]})")
+    return path
 
 
 def load_dataset(path):
-    """A contaminated-v1 .npz (docs/datasets.md) as (arrays, metadata). make_contaminated.py writes
-    valid files; these checks turn any other file into one line saying what is wrong."""
-    if not path or not os.path.isfile(path):
-        raise UsageError(f"dataset file '{path}' not found; build one with make_contaminated.py (README)")
+    """A contaminated-v1 .npz (docs/datasets.md) as (arrays, metadata); make_contaminated.py writes valid
+    files, and these checks turn any other file into one line saying what is wrong."""
+    if not os.path.isfile(path):
+        raise UsageError(f"--dataset '{path}' is a folder; pass the .npz file itself" if os.path.isdir(path) else
+                         f"dataset file '{path}' not found; build one with make_contaminated.py (README)")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -476,317 +490,220 @@ def load_dataset(path):
     except Exception as e:  # zip, pickle, format or JSON errors all mean: not a readable dataset
         raise UsageError(f"cannot read '{path}' as an .npz with a JSON 'metadata' string ({type(e).__name__}: "
                          f"{e}); rebuild it with make_contaminated.py")
-    missing = [k for k in DATASET_KEYS if k not in data] + ([] if meta is not None else ["metadata"])
-    if missing:
+    if missing := [k for k in DATASET_KEYS if k not in data] + ([] if meta is not None else ["metadata"]):
         raise UsageError(f"'{path}' lacks the keys {missing}; see docs/datasets.md for the format")
     obs = data["observations"]
-    n = obs.shape[0] if obs.ndim else 0
+    n = len(obs) if obs.ndim else 0
     for key, dtype in DATASET_KEYS.items():
         arr, ndim = data[key], 2 if key in ("observations", "actions", "next_observations") else 1
-        if arr.dtype != dtype:
-            raise UsageError(f"'{key}' in '{path}' has dtype {arr.dtype}, expected {np.dtype(dtype)}; "
-                             f"convert it with .astype(np.{np.dtype(dtype).name})")
-        if arr.ndim != ndim or len(arr) != n or (key == "next_observations" and arr.shape != obs.shape):
-            raise UsageError(f"'{key}' in '{path}' has shape {arr.shape}, expected ({n}{', dim' if ndim == 2 else ''})"
-                             f" with the rows of observations {obs.shape}")
-        if dtype == np.float32 and not np.isfinite(arr).all():
-            raise UsageError(f"'{key}' in '{path}' holds NaN or inf values; clean or rebuild the dataset")
-    if n == 0:
-        raise UsageError(f"'{path}' holds no transitions")
-    if not (isinstance(meta, dict) and meta.get("format") == "contaminated-v1" and
-            all(k in meta for k in ("env_id", "ref_min_score", "ref_max_score"))):
-        raise UsageError(f"'{path}' has metadata {str(meta)[:60]!r}, expected format 'contaminated-v1' with "
-                         f"env_id, ref_min_score and ref_max_score; see docs/datasets.md")
+        fault = (f"dtype {arr.dtype}, expected {np.dtype(dtype)}" if arr.dtype != dtype else
+                 f"shape {arr.shape}, expected {ndim} dims and the {n} rows of observations {obs.shape}"
+                 if arr.ndim != ndim or len(arr) != n or (key == "next_observations" and arr.shape != obs.shape) else
+                 "NaN or inf values" if dtype == np.float32 and not np.isfinite(arr).all() else None)
+        if fault:
+            raise UsageError(f"'{key}' in '{path}' has {fault}; fix or rebuild the dataset (docs/datasets.md)")
+    if n == 0 or not (isinstance(meta, dict) and meta.get("format") == "contaminated-v1" and
+                             all(k in meta for k in ("env_id", "ref_min_score", "ref_max_score"))):
+        raise UsageError(f"'{path}' holds no transitions" if n == 0 else f"'{path}' has metadata "
+                         f"{str(meta)[:60]!r}, expected format 'contaminated-v1' with env_id, ref_min_score "
+                         f"and ref_max_score; see docs/datasets.md")
     return data, meta
 
 
 def make_env(env_id):
     import gymnasium as gym
-    if env_id.startswith("AdroitHand"):
-        try:
-            import gymnasium_robotics  # noqa: F401  (registers the Adroit envs)
-        except ImportError:
-            raise UsageError(f"{env_id} needs gymnasium-robotics: pip install -r requirements-extra.txt")
     try:
+        if env_id.startswith("AdroitHand"):
+            import gymnasium_robotics  # noqa: F401  (registers the Adroit envs; requirements-extra.txt)
         return gym.make(env_id)
     except Exception as e:
-        raise UsageError(f"cannot make env '{env_id}' ({type(e).__name__}: {e}); pass a gymnasium id "
-                         f"such as Walker2d-v5 with --env-id")
+        raise UsageError(f"cannot make env '{env_id}' ({type(e).__name__}: {e}); pass a gymnasium id such as "
+                         f"Walker2d-v5 with --env-id")
 
 
 def eval_env(args, data, meta):
-    """The evaluation env, its max_action and the reference scores of the env actually evaluated
-    (the dataset's metadata in the dataset's env, D4RL's table in another), with their source."""
+    """The evaluation env, its id and max_action, and the reference scores of the env evaluated (the
+    dataset's metadata in the dataset's env, D4RL's table in another) with their source."""
     env_id = args.env_id or meta["env_id"]
     if env_id != meta["env_id"] and not args.allow_env_mismatch:
         raise UsageError(f"the dataset was recorded in {meta['env_id']} but --env-id is {env_id}; drop --env-id "
                          f"to evaluate in the dataset's env, or add --allow-env-mismatch")
     env = make_env(env_id)
-    for name, space in (("observations", env.observation_space), ("actions", env.action_space)):
-        if space.shape != data[name].shape[1:]:
-            raise UsageError(f"dataset {name} have dim {data[name].shape[1]} but {env_id} has {space.shape}; "
-                             f"pass the matching --env-id")
-    high = env.action_space.high
+    high, amax, dims = env.action_space.high, np.abs(data["actions"]).max(), (data["observations"].shape[1:],
+                                                                             data["actions"].shape[1:])
+    if dims != (env.observation_space.shape, env.action_space.shape):
+        raise UsageError(f"dataset observations and actions have dim {dims} but {env_id} has "
+                         f"{(env.observation_space.shape, env.action_space.shape)}; pass the matching --env-id")
     if not (np.allclose(env.action_space.low, -high) and np.allclose(high, high[0])):
-        raise UsageError(f"{env_id}'s action box is not [-h, h] with one h for every dimension, "
-                         f"which this script assumes (max_action * tanh); rescale the env's actions")
-    if np.abs(data["actions"]).max() > high.max() + 1e-4:
-        raise UsageError(f"dataset actions reach {np.abs(data['actions']).max():.3f}, outside the action "
-                         f"bound {high.max()} of {env_id}; clip them with np.clip")
+        raise UsageError(f"{env_id}'s action box is not [-h, h] with one h for every dimension, which this "
+                         f"script assumes (max_action * tanh); rescale the env's actions")
+    if amax > high.max() + 1e-4:
+        raise UsageError(f"dataset actions reach {amax:.3f}, outside the action bound {high.max()} of {env_id}; "
+                         f"clip them with np.clip")
+    ref, source = D4RL_REF_SCORES.get(task_of(env_id), (math.nan, math.nan)), f"D4RL's table for {env_id}"
     if env_id == meta["env_id"]:
-        return env, env_id, float(high[0]), (float(meta["ref_min_score"]), float(meta["ref_max_score"])), \
-            "the dataset's metadata"
-    ref = D4RL_REF_SCORES.get(task_of(env_id), (math.nan, math.nan))
-    return env, env_id, float(high[0]), ref, (f"D4RL's table for {env_id}" if task_of(env_id) in D4RL_REF_SCORES
-                                              else f"nowhere (none known for {env_id}): they are nan")
-# ---- end shared -------------------------------------------------------------------------------
+        ref, source = (meta["ref_min_score"], meta["ref_max_score"]), "the dataset's metadata"
+    return env, env_id, float(high[0]), ref, source if not math.isnan(ref[0]) else f"nowhere (none for {env_id})"
 
 
-# ---- shared: the run folder, checkpoints and the policy file ----------------------------------
-LOCK_FILE = "run.lock"  # in each run folder: the pid of the process writing it (lock_run)
-HELD_LOCKS = {}  # path -> open file of each run.lock this process holds (the flock lasts while it is open)
+def machine(device):
+    """What a run repeats exactly only on: the CPU (GPU) model and the versions of Python and the libraries."""
+    cpu = platform.processor() or platform.machine()
+    if os.path.isfile("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    return {"cpu": cpu, "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+            "python": platform.python_version(), **{k: version(k) for k in ("torch", "numpy", "gymnasium", "mujoco")}}
 
 
 def open_run(args, script):
-    """Resolve the flags (--resume: the saved ones), read the dataset, make the env, and create or
-    reopen the run folder with its config.json. Returns what main() needs as a namespace. Nothing is
-    written before every check has passed, nor in a folder a live process holds (lock_run; for
-    --resume in load_checkpoint, after its checks of the run's files)."""
-    longer = False
-    if args.resume:
-        config_path = os.path.join(args.resume, "config.json")
-        if not os.path.isfile(config_path):
-            raise UsageError(f"'{args.resume}' is not a run folder (no config.json); pass the folder "
-                             f"printed by the run you want to continue")
-        saved = read_config(config_path)
-        longer = args.total_updates not in (None, saved["total_updates"])
-        if longer:  # continue to another length; load_checkpoint records it in config.json
-            saved["total_updates"] = args.total_updates
-        # A flag added after the run started takes the value that versions before it used.
-        args = argparse.Namespace(**{**vars(parse_args([])), **LEGACY_DEFAULTS, **saved, "resume": args.resume,
-                                     "device": args.device})
-    elif args.dataset is None:
-        raise UsageError("--dataset PATH is required (or --resume RUN_DIR); build one with make_contaminated.py")
-    args.total_updates = 1_000_000 if args.total_updates is None else args.total_updates
-    check_flags(args)
-    torch.set_num_threads(args.threads)
+    """Resolve the flags (--resume: the run's own, from its checkpoint), read the dataset, make the env, and
+    create or reopen the run folder, locked, with config.json: the flags, the algorithm, the dataset's
+    metadata and the machine. Nothing is written before every check has passed."""
     device = torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and
                                                              torch.cuda.is_available()) else "cpu")
-    data, meta = load_dataset(args.dataset)
-    if args.resume:  # the same path may hold another build (docs/datasets.md: builds of tool 1.0 differ by CPU)
-        then = saved.get("dataset_metadata") or {}
-        if any(then[k] != meta.get(k) for k in ("counts", "average_reward") if k in then):
-            raise UsageError(f"'{args.dataset}' is not the dataset this run started with (average reward "
-                             f"{meta.get('average_reward')}, the run's {then.get('average_reward')}); rebuild the "
-                             f"run's dataset (docs/datasets.md) or start a new run")
-    resolve_preset(args, args.env_id or meta["env_id"])
-    env, env_id, max_action, ref, ref_source = eval_env(args, data, meta)
-    name = args.run_name or f"{meta.get('setting', 'dataset')}__{script}__{args.seed}__{int(time.time())}"
-    run_dir = args.resume or os.path.join(args.runs_dir, name)
+    run, ckpt = argparse.Namespace(script=script, device=device, dir=args.resume, lock=None), None
     if args.resume:
-        config = saved
-    else:
-        make_run_dir(run_dir, script, args.overwrite)
-        args.run_name, args.env_id = name, env_id
-        config = dict(vars(args), algo=algo_name(args), dataset_metadata=meta)
-        atomic_write(os.path.join(run_dir, "config.json"), lambda p: write_text(p, json.dumps(config, indent=2)))
+        claim_run_dir(run, new=False)
+        ckpt = read_checkpoint(run)
+        args = argparse.Namespace(**{**{k: ckpt["config"][k] for k in vars(args)}, "resume": run.dir, "device":
+                                     args.device, "total_updates": args.total_updates or ckpt["config"]["total_updates"]})
+        if ckpt["step"] > args.total_updates:
+            raise UsageError(f"'{run.dir}/checkpoint.pt' is at update {ckpt['step']}, past --total-updates "
+                             f"{args.total_updates}; pass --total-updates {ckpt['step']} or more")
+    args.total_updates = args.total_updates or 1_000_000
+    check_flags(args)
+    torch.set_num_threads(args.threads)
+    args.dataset = args.dataset or default_dataset()
+    data, meta = load_dataset(args.dataset)
+    then = ckpt["config"]["dataset_metadata"] if ckpt else meta
+    if any(then.get(k) != meta.get(k) for k in ("counts", "average_reward")):
+        raise UsageError(f"'{args.dataset}' is not the dataset this run started with (average reward "
+                         f"{meta.get('average_reward')}, the run's {then.get('average_reward')}); rebuild the "
+                         f"run's dataset (docs/datasets.md) or start a new run")
+    resolve_preset(args, args.env_id or meta["env_id"])
+    run.env, env_id, run.max_action, run.ref, ref_source = eval_env(args, data, meta)
+    if not ckpt:
+        args.env_id = env_id
+        args.run_name = args.run_name or f"{meta.get('setting', 'dataset')}__{script}__{args.seed}__{int(time.time())}"
+        run.dir = os.path.join(args.runs_dir, args.run_name)
+        claim_run_dir(run, new=True, overwrite=args.overwrite)
+    config = ckpt["config"] if ckpt else {"algo": algo_name(args), "dataset_metadata": meta, "machine": machine(device)}
+    run.config = {**config, **vars(args)}
+    if not ckpt:
+        atomic_write(os.path.join(run.dir, "config.json"), lambda p: write_text(p, json.dumps(run.config, indent=2)))
     print(f"{algo_name(args)} on {meta.get('setting', args.dataset)} ({len(data['rewards'])} transitions, env "
-          f"{env_id}, device {device}) -> {run_dir}; normalized scores use reference scores from {ref_source}")
-    return argparse.Namespace(args=args, script=script, device=device, data=data, env=env, max_action=max_action,
-                              ref=ref, dir=run_dir, config=config, ckpt_path=os.path.join(run_dir, "checkpoint.pt"),
-                              longer=longer)
+          f"{env_id}, device {device}) -> {run.dir}; normalized scores use reference scores from {ref_source}")
+    run.args, run.data, run.ckpt = args, data, ckpt
+    return run
 
 
-def read_config(path):
-    """A run folder's config.json for --resume, checked: a JSON object with the keys every run writes,
-    holding each flag as the parser gives it. A damaged file is refused, never used or rewritten."""
+def claim_run_dir(run, new, overwrite=False):
+    """Create (new) or reopen the run folder and lock it: run.lock, holding the pid, under an exclusive flock
+    that the system frees when the process ends, however it ends. Refused: a folder with no config.json (no
+    run folder), a folder another live process holds, and an existing run folder for a new run unless
+    --overwrite, which empties it."""
+    exists = os.path.exists(run.dir)
+    if (exists or not new) and not os.path.isfile(os.path.join(run.dir, "config.json")):
+        raise UsageError(f"'{run.dir}' {'exists and ' if exists else ''}is not a run folder (no config.json), so "
+                         f"it is left alone; " + ("pick another --run-name" if new else "pass the folder of a run"))
     try:
-        with open(path) as f:
-            saved = json.load(f)
-        if not isinstance(saved, dict):
-            raise ValueError(f"it holds a JSON {type(saved).__name__}, not an object")
-        missing = [k for k in ("dataset", "total_updates", "run_name", "env_id", "algo") if k not in saved]
-        if missing or not isinstance(saved.get("dataset_metadata", {}), dict):
-            raise ValueError(f"no {', '.join(missing)}" if missing else "dataset_metadata is not an object")
-        defaults, argv = vars(parse_args([])), []
-        for key, value in saved.items():  # each flag that is not at its default, as a command line gives it
-            if key in defaults and not (value == defaults[key] and type(value) is type(defaults[key])):
-                flag = "--" + key.replace("_", "-")
-                if isinstance(value, bool):
-                    argv.append(flag if value else "--no-" + flag[2:])
-                else:
-                    argv.append(f"{flag}={'' if value is None else value}")
-        parsed = vars(parse_args(argv))
-        wrong = [k for k in saved if k in defaults and parsed[k] != saved[k]]
-        if wrong:
-            raise ValueError(f"{', '.join(wrong)} hold no flag values")
-    except (OSError, ValueError, UsageError) as e:  # JSON and encoding errors are ValueErrors
-        raise UsageError(f"'{path}' is damaged ({str(e).removesuffix('; see --help')}); repair it by hand "
-                         f"(docs/formats.md) or start the run again under another --run-name")
-    return saved
-
-
-def lock_run(run_dir):
-    """Hold run_dir/run.lock until the run ends (unlock_run): an exclusive flock, which the system also
-    frees when the process ends, however it ends; the file holds the pid. A folder another live
-    process holds is refused. (No flock on Windows: there folders are not guarded.)"""
-    try:
-        import fcntl
-    except ImportError:
-        return
-    path = os.path.realpath(os.path.join(run_dir, LOCK_FILE))
-    try:
-        f = open(path, "a+")
+        os.makedirs(run.dir, exist_ok=True)
+        run.lock = open(os.path.join(run.dir, LOCK_FILE), "a+")
+        if os.name != "nt":  # no flock on Windows: folders are not guarded there
+            import fcntl
+            fcntl.flock(run.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        run.lock.seek(0)
+        if (pid := run.lock.read().strip()) != str(os.getpid()):  # (this process: main() called again)
+            raise UsageError(f"run folder '{run.dir}' is being written by process {pid}, which is still running; "
+                             f"leave it to finish or stop it (kill -INT {pid}), or pick another --run-name")
     except OSError as e:
-        raise UsageError(f"cannot write in the run folder '{run_dir}' ({e.strerror or e}); pass a --runs-dir "
-                         f"(or --resume a copy of the folder) you can write to")
+        raise UsageError(f"cannot write the run folder '{run.dir}' ({e.strerror or e}); pass a --runs-dir (or "
+                         f"--resume a copy of the folder) you can write to")
+    run.lock.truncate(0)
+    run.lock.write(f"{os.getpid()}\n")
+    run.lock.flush()
+    if new and exists and not overwrite:
+        raise UsageError(f"run folder '{run.dir}' exists; " + (
+            f"continue it with: python {run.script}.py --resume {shlex.quote(run.dir)}"
+            if os.path.isfile(os.path.join(run.dir, "checkpoint.pt"))
+            else "it has no checkpoint to resume: start it again in place with --overwrite") + ", or pick another --run-name")
+    for entry in set(os.listdir(run.dir)) - {LOCK_FILE} if new and exists else ():
+        path = os.path.join(run.dir, entry)
+        shutil.rmtree(path) if os.path.isdir(path) and not os.path.islink(path) else os.remove(path)
+
+
+def read_checkpoint(run):
+    """checkpoint.pt for --resume, checked: the run's state and its config, with the flags it runs with."""
+    path, again = os.path.join(run.dir, "checkpoint.pt"), "start it again in place: its first command with --overwrite"
+    if not os.path.isfile(path):
+        raise UsageError(f"'{run.dir}' has no checkpoint.pt (it stopped before its first save); {again}")
     try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.seek(0)
-        pid = f.read().strip() or "?"
-        f.close()
-        if pid == str(os.getpid()):  # this process holds it already (main() called again, or the other trainer's)
-            return
-        raise UsageError(f"run folder '{run_dir}' is being written by process {pid}, which is still running; "
-                         f"leave it to finish or stop it (kill -INT {pid}), or pick another --run-name")
-    f.seek(0)
-    f.truncate()
-    f.write(f"{os.getpid()}\n")
-    f.flush()
-    HELD_LOCKS[path] = f
-
-
-def unlock_run(run_dir):
-    """The run has ended: give its folder's lock back (a process that ends gives it back anyway)."""
-    f = HELD_LOCKS.pop(os.path.realpath(os.path.join(run_dir, LOCK_FILE)), None)
-    if f:
-        f.close()
-
-
-def make_run_dir(run_dir, script, overwrite):
-    """Create the run folder and lock it; an existing one only with --overwrite (emptied, lock kept), and
-    never a folder that is no run folder or that a live process holds."""
-    exists = os.path.exists(run_dir)
-    if exists and not os.path.isfile(os.path.join(run_dir, "config.json")):
-        raise UsageError(f"'{run_dir}' exists and is not a run folder (no config.json), so it is left alone; "
-                         f"pick another --run-name")
-    try:
-        os.makedirs(run_dir, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"cannot create the run folder '{run_dir}' ({e.strerror or e}); pass a --runs-dir "
-                         f"you can write to")
-    lock_run(run_dir)
-    if exists and not overwrite:
-        unlock_run(run_dir)
-        raise UsageError(f"run folder '{run_dir}' exists; " + (
-            f"continue it with: python {script}.py --resume {shlex.quote(run_dir)}"
-            if os.path.isfile(os.path.join(run_dir, "checkpoint.pt"))
-            else "it has no checkpoint to resume: start it again in place with --overwrite")
-            + ", or pick another --run-name")
-    for entry in os.listdir(run_dir) if exists else []:  # --overwrite: all but the lock this process holds
-        path = os.path.join(run_dir, entry)
-        if entry == LOCK_FILE:
-            continue
-        if os.path.isdir(path) and not os.path.islink(path):
-            shutil.rmtree(path)
-        else:
-            os.remove(path)
+        ckpt = torch.load(path, weights_only=True, map_location=run.device)
+        if "config" not in ckpt:  # a checkpoint from before the flags were saved in it: config.json holds them
+            with open(os.path.join(run.dir, "config.json")) as f:
+                ckpt["config"] = f.read()
+        ckpt.update(step=int(ckpt["step"]), rows=json.loads(ckpt["rows"]), q_history=json.loads(ckpt["q_history"]),
+                    config=json.loads(ckpt["config"]), rng_cpu=ckpt["rng_cpu"].cpu())  # map_location moved it
+        if missing := set(vars(parse_args([]))) - set(ckpt["config"]):
+            raise ValueError(f"its config lacks the flags {sorted(missing)}")
+    except Exception as e:
+        raise UsageError(f"cannot load '{path}' ({type(e).__name__}: {e}); it is damaged or from another version: {again}")
+    return ckpt
 
 
 def load_checkpoint(run, nets, opts, tensors=None):
-    """For --resume: lock the folder, load nets, optimisers, named tensors, the RNG and the logs from
-    checkpoint.pt in place, check progress.csv against them, then record a new --total-updates in
-    config.json. Returns the training state (step 0 and empty logs for a new run)."""
-    state = {"step": 0, "rows": [], "q_history": {"step": [], "expert": [], "nonexpert": []}, "stats": {}}
-    if not run.args.resume:
-        return state
-    lock_run(run.dir)
+    """The training state: step 0 and empty logs for a new run; for --resume the checkpoint's nets, optimisers,
+    named tensors, RNG and logs, from which config.json and progress.csv are then written again."""
+    if not run.ckpt:
+        return {"step": 0, "rows": [], "q_history": {"step": [], "expert": [], "nonexpert": []}, "stats": {}}
     try:
-        read_checkpoint(run, nets, opts, tensors, state)
-    except UsageError:
-        unlock_run(run.dir)
-        raise
-    if run.longer:
-        atomic_write(os.path.join(run.dir, "config.json"), lambda p: write_text(p, json.dumps(run.config, indent=2)))
+        for key, module in [*nets.items(), *(("opt_" + k, o) for k, o in opts.items())]:
+            module.load_state_dict(run.ckpt[key])
+        with torch.no_grad():
+            for key, tensor in (tensors or {}).items():
+                tensor.copy_(run.ckpt[key])
+        torch.set_rng_state(run.ckpt["rng_cpu"])
+        if run.device.type == "cuda" and "rng_cuda" in run.ckpt:
+            torch.cuda.set_rng_state(run.ckpt["rng_cuda"].cpu())
+    except Exception as e:
+        raise UsageError(f"cannot load '{run.dir}/checkpoint.pt' ({type(e).__name__}: {e}); it is damaged")
+    state = {k: run.ckpt[k] for k in ("step", "rows", "q_history", "stats")}
+    atomic_write(os.path.join(run.dir, "config.json"), lambda p: write_text(p, json.dumps(run.config, indent=2)))
+    atomic_write(os.path.join(run.dir, "progress.csv"), lambda p: write_csv(p, state["rows"]))
     print(f"resumed {run.dir} at update {state['step']}")
     return state
 
 
-def read_checkpoint(run, nets, opts, tensors, state):
-    """load_checkpoint's reading and checks: a damaged checkpoint.pt or progress.csv is refused."""
-    again = f"start it again in place: its first command (flags in {run.dir}/config.json) with --overwrite"
-    if not os.path.isfile(run.ckpt_path):
-        raise UsageError(f"'{run.dir}' has no checkpoint.pt (it stopped before its first save); {again}")
-    try:
-        ckpt = torch.load(run.ckpt_path, weights_only=True, map_location=run.device)
-        for key, module in [*nets.items(), *(("opt_" + k, o) for k, o in opts.items())]:
-            module.load_state_dict(ckpt[key])
-        with torch.no_grad():
-            for key, tensor in (tensors or {}).items():
-                tensor.copy_(ckpt[key])
-        torch.set_rng_state(ckpt["rng_cpu"].cpu())  # map_location moved it
-        if run.device.type == "cuda" and "rng_cuda" in ckpt:
-            torch.cuda.set_rng_state(ckpt["rng_cuda"].cpu())
-        state.update(step=int(ckpt["step"]), stats=dict(ckpt["stats"]), rows=json.loads(ckpt["rows"]),
-                     q_history=json.loads(ckpt["q_history"]))
-    except Exception as e:
-        raise UsageError(f"cannot load '{run.ckpt_path}' ({type(e).__name__}: {e}); it is damaged or from "
-                         f"another version: {again}")
-    if state["step"] > run.args.total_updates:
-        raise UsageError(f"'{run.ckpt_path}' is at update {state['step']}, past --total-updates "
-                         f"{run.args.total_updates}; pass --total-updates {state['step']} or more")
-    check_progress(os.path.join(run.dir, "progress.csv"), state["rows"], state["step"])
-
-
-def check_progress(path, rows, step):
-    """--resume: progress.csv must be the file this run wrote: the checkpoint's rows, then at most rows
-    past its update (evaluations after the checkpoint, made again). Missing, it is rebuilt."""
-    if not os.path.exists(path):
-        return
-    head = csv_text(rows)
-    try:
-        with open(path, newline="") as f:
-            text = f.read()
-        later = list(csv.reader(io.StringIO(text[len(head):]))) if text.startswith(head) else None
-        ok = later is not None and all(len(r) == len(CSV_FIELDS) and int(r[0]) > step for r in later)
-    except (OSError, ValueError, csv.Error):
-        ok = False
-    if not ok:
-        raise UsageError(f"'{path}' is not the progress.csv of this run's checkpoint at update {step} (damaged, "
-                         f"edited or another run's); move it away and resume again: its rows up to update {step} "
-                         f"are rebuilt from the checkpoint")
-
-
 def save_checkpoint(run, step, nets, opts, state, tensors=None):
     ckpt = {"step": step, "rows": json.dumps(state["rows"]), "q_history": json.dumps(state["q_history"]),
-            "stats": state["stats"], "rng_cpu": torch.get_rng_state(),
+            "config": json.dumps(run.config), "stats": state["stats"], "rng_cpu": torch.get_rng_state(),
             **{key: t.detach().clone() for key, t in (tensors or {}).items()},
-            **{key: m.state_dict() for key, m in nets.items()},
-            **{"opt_" + key: o.state_dict() for key, o in opts.items()}}
+            **{key: m.state_dict() for key, m in nets.items()}, **{"opt_" + k: o.state_dict() for k, o in opts.items()}}
     if run.device.type == "cuda":
         ckpt["rng_cuda"] = torch.cuda.get_rng_state()
-    atomic_write(run.ckpt_path, lambda p: torch.save(ckpt, p))
+    atomic_write(os.path.join(run.dir, "checkpoint.pt"), lambda p: torch.save(ckpt, p))
 
 
 def save_policy(run, actor, obs_mean, obs_std, state):
-    """policy.pt (docs/formats.md): everything needed to act, loadable with weights_only=True; and
-    q_values.npz, the held-out Q values of every evaluation (Fig. 6)."""
+    """policy.pt (docs/formats.md): all it takes to act, loadable with weights_only=True; q_values.npz: the
+    held-out Q values of every evaluation (Fig. 6)."""
     policy = {"format": "policy-v1", "algo": run.config["algo"], "env_id": run.args.env_id,
               "obs_dim": actor.net[0].in_features, "act_dim": actor.net[-1].out_features // POLICY_HEADS,
               "max_action": float(actor.max_action), "hidden": [256, 256], "output": POLICY_OUTPUT,
               "obs_mean": obs_mean.cpu().clone(), "obs_std": obs_std.cpu().clone(),
-              "actor": {k: v.cpu().clone() for k, v in actor.net.state_dict().items()},
-              "config": json.dumps(run.config)}
+              "actor": {k: v.cpu().clone() for k, v in actor.net.state_dict().items()}, "config": json.dumps(run.config)}
     atomic_write(os.path.join(run.dir, "policy.pt"), lambda p: torch.save(policy, p))
     q = {f"q_{k}": np.array(state["q_history"][k], dtype=np.float32) for k in ("expert", "nonexpert")}
     atomic_write(os.path.join(run.dir, "q_values.npz"),
-                 lambda p: save_npz(p, step=np.array(state["q_history"]["step"]), **q))
+                 lambda p: np.savez_compressed(p, step=np.array(state["q_history"]["step"]), **q))
 
 
 def atomic_write(path, write):
-    """Write via a temporary file in the same folder, then rename: never a half-written file."""
-    tmp = f"{path}.{os.getpid()}.tmp"
+    """Write via a temporary file in the same folder (with the same extension), then rename: never a
+    half-written file."""
+    tmp = "{}.{}.tmp{}".format(*os.path.splitext(path)[:1], os.getpid(), os.path.splitext(path)[1])
     try:
         write(tmp)
         os.replace(tmp, path)
@@ -800,13 +717,13 @@ def write_text(path, text):
         f.write(text)
 
 
-def save_npz(path, **arrays):
-    with open(path, "wb") as f:  # a file object keeps numpy from appending ".npz" to the temp name
-        np.savez_compressed(f, **arrays)
-# ---- end shared -------------------------------------------------------------------------------
+def write_csv(path, rows):
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
 
 
-# ---- shared: metrics, logging and signals -----------------------------------------------------
 def accumulate(stats, metrics):
     """Add one update's metrics to the running sums in `stats` (maximum for *_max), on the device."""
     for key, value in metrics.items():
@@ -819,24 +736,23 @@ def accumulate(stats, metrics):
 
 
 class Logger:
-    """progress.csv (CSV_FIELDS), optional TensorBoard and wandb, and the stdout line (docs/formats.md)."""
+    """progress.csv (CSV_FIELDS; docs/formats.md), the updates per second, optional TensorBoard and wandb."""
 
     def __init__(self, run, start):
-        self.run, self.writer, self.t_last, self.it_last = run, None, time.time(), start
-        if run.args.tensorboard:
-            try:
+        self.run, self.t_last, self.it_last, self.writer = run, time.time(), start, None
+        try:
+            if run.args.tensorboard:
                 from torch.utils.tensorboard import SummaryWriter
                 self.writer = SummaryWriter(run.dir)
-            except ImportError:
-                print("warning: --tensorboard needs `pip install tensorboard`; logging to CSV only", file=sys.stderr)
-        if run.args.track:
-            import wandb
-            wandb.init(project=run.args.wandb_project, name=run.config["run_name"], config=run.config, resume="allow")
+            if run.args.track:
+                import wandb
+                wandb.init(project=run.args.wandb_project, name=run.args.run_name, config=run.config, resume="allow")
+        except ImportError as e:
+            raise UsageError(f"--tensorboard and --track need `pip install tensorboard wandb` ({e})")
 
     def evaluation(self, state, it, returns, diag, qs):
         """Append one row: the evaluation, the means of the update metrics since the last row, diag/."""
-        ref_min, ref_max = self.run.ref
-        stats, ret = state["stats"], float(np.mean(returns))
+        (ref_min, ref_max), stats, ret = self.run.ref, state["stats"], float(np.mean(returns))
         row = {"step": it, "eval/return": ret, "eval/return_std": float(np.std(returns)),
                "eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min), **diag,
                **{k: float(v) / (1 if k.endswith("_max") else stats["n/" + k])
@@ -851,50 +767,34 @@ class Logger:
         now = time.time()
         self.sps, self.t_last, self.it_last = (it - self.it_last) / max(now - self.t_last, 1e-9), now, it
         numbers = {**{k: v for k, v in row.items() if not isinstance(v, str)}, "charts/SPS": self.sps}
-        if self.writer:
-            for k, v in numbers.items():
-                self.writer.add_scalar(k, v, it)
+        for k, v in numbers.items() if self.writer else ():
+            self.writer.add_scalar(k, v, it)
         if self.run.args.track:
-            import wandb
-            wandb.log(numbers, step=it)
+            __import__("wandb").log(numbers, step=it)
         return row
 
     def close(self):
         if self.writer:
             self.writer.close()
-        unlock_run(self.run.dir)
+        self.run.lock and self.run.lock.close()
         print(f"done: {self.run.dir}/policy.pt, progress.csv")
 
 
-def csv_text(rows):
-    out = io.StringIO()
-    writer = csv.DictWriter(out, fieldnames=CSV_FIELDS, extrasaction="ignore")
-    writer.writeheader()
-    writer.writerows(rows)
-    return out.getvalue()
-
-
-def write_csv(path, rows):
-    with open(path, "w", newline="") as f:
-        f.write(csv_text(rows))
-
-
 class StopOnSignal:
-    """Within `with StopOnSignal() as stop:`, Ctrl-C (SIGINT) or SIGTERM set stop.requested: the loop
-    finishes the current update, saves a checkpoint and exits 130. A second signal stops at once
-    (the last checkpoint stays). Handlers are installed in the main thread only."""
+    """Within `with StopOnSignal() as stop:`, Ctrl-C (SIGINT) or SIGTERM sets stop.requested: the loop finishes
+    the update, saves a checkpoint and exits 130; a second signal stops at once (the last checkpoint stays)."""
 
     def __enter__(self):
         self.requested, self.saved = False, {}
-        if threading.current_thread() is threading.main_thread():
-            self.saved = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
+            self.saved = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
         return self
 
     def __exit__(self, *exc):
         for sig, handler in self.saved.items():
             signal.signal(sig, handler)
 
-    def _handle(self, signum, frame):
+    def handle(self, signum, frame):
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
@@ -902,7 +802,7 @@ class StopOnSignal:
               f"(again to stop at once)", file=sys.stderr, flush=True)
 
     def exit(self, run, it):
-        unlock_run(run.dir)
+        run.lock and run.lock.close()
         print(f"interrupted at update {it}; checkpoint saved; continue with: python {run.script}.py --resume "
               f"{shlex.quote(run.dir)}", flush=True)
         return 130

@@ -102,7 +102,10 @@ def new_fork(run, checkpoint, sets, out, total_updates=None):
     tmp = f"{os.path.normpath(out)}.{os.getpid()}.tmp"
     try:
         os.makedirs(tmp)
-        shutil.copyfile(checkpoint, os.path.join(tmp, "checkpoint.pt"))
+        if "config" in ckpt:  # the trainers resume with the flags in the checkpoint: the fork's go there too
+            torch.save(dict(ckpt, config=json.dumps(cfg)), os.path.join(tmp, "checkpoint.pt"))
+        else:
+            shutil.copyfile(checkpoint, os.path.join(tmp, "checkpoint.pt"))
         for name, content in (("config.json", cfg), ("fork.json", info)):
             T.write_text(os.path.join(tmp, name), json.dumps(content, indent=2) + "\n")
         os.rename(tmp, out)

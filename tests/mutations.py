@@ -226,14 +226,17 @@ EVAL_RNG = (PROTOCOL + "::test_evaluating_leaves_the_training_unchanged",)
 EVAL_REPLAY = (PROTOCOL + "::test_td3bc_evaluation_replays_from_policy_file",)
 SCORE = (PROTOCOL + "::test_normalised_score_uses_the_datasets_reference_scores",)
 REF_SCORES = (PROTOCOL + "::test_d4rl_reference_scores_agree_with_d4rl",)
-CONFIG = (FOLDERS + "::test_damaged_config_json_is_refused_and_nothing_changes",)
+RESUME_FLAGS = (FOLDERS + "::test_resume_takes_its_flags_from_the_checkpoint_and_writes_config_json_again",)
 CHECKPOINT = (FOLDERS + "::test_damaged_checkpoint_is_refused_and_nothing_changes",)
-PROGRESS = (FOLDERS + "::test_progress_csv_must_be_the_checkpoints",)
+PROGRESS = (FOLDERS + "::test_progress_csv_is_written_again_from_the_checkpoint",)
 UNWRITABLE = (FOLDERS + "::test_unwritable_runs_dir_is_one_line",)
 QUOTED = (FOLDERS + "::test_printed_commands_survive_a_path_with_a_space_and_a_quote",)
 QUOTED_MC = (FOLDERS + "::test_make_contaminated_commands_survive_a_path_with_a_space",)
 LIVE = (FOLDERS + "::test_a_folder_a_live_process_writes_is_left_alone",)
 ACTIONS = (FOLDERS + "::test_actions_far_outside_the_box_are_refused_like_the_trainers_refuse_them",)
+NEWCOMER = ("tests/test_td3bc_pp.py::test_no_dataset_builds_the_labs_dataset_once_and_reuses_it",)
+FOLDER = ("tests/test_td3bc_pp.py::test_existing_run_dir_and_missing_resume",)
+MACHINE = ("tests/test_td3bc_pp.py::test_config_json_records_the_machine",)
 MUTATIONS += [
     # ---- defaults (tests/test_defaults.py): a default that drifts from docs/td3bc_pp.md or docs/bear.md
     (TD3, 'g.add_argument("--tau", type=float, default=0.005)', 'g.add_argument("--tau", type=float, default=0.01)',
@@ -242,8 +245,8 @@ MUTATIONS += [
      "default GP period 4 instead of the paper's N = 5", DEFAULTS),
     (TD3, "alpha, gp_lambda = 2.5, 1.0", "alpha, gp_lambda = 2.5, 0.1",
      "unset lambda_GP resolves to relocate's 0.1", DEFAULTS),
-    (TD3, "args.total_updates = 1_000_000 if args.total_updates is None", "args.total_updates = 100_000 if "
-     "args.total_updates is None", "default length 100k instead of the paper's 1M updates", DEFAULTS),
+    (TD3, "args.total_updates = args.total_updates or 1_000_000", "args.total_updates = args.total_updates or "
+     "100_000", "default length 100k instead of the paper's 1M updates", DEFAULTS),
     (TD3, '"door": (0.5, 1.0)', '"door": (0.2, 1.0)', "--preset paper: door alpha 0.2 (hammer's) instead of 0.5",
      DEFAULTS),
     (TD3, 'g.add_argument("--normalize-states", action=argparse.BooleanOptionalAction, default=True)',
@@ -353,62 +356,52 @@ MUTATIONS += [
     (BEAR, '"eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min)',
      '"eval/normalized_score": 100 * ret / ref_max', "normalised score without the reference minimum",
      SCORE),
-    (TD3, 'float(high[0]), (float(meta["ref_min_score"]), float(meta["ref_max_score"])), \\',
-     'float(high[0]), D4RL_REF_SCORES[task_of(env_id)], \\', "scores from D4RL's table, not the dataset's own",
-     SCORE),
-    (BEAR, 'float(high[0]), (float(meta["ref_min_score"]), float(meta["ref_max_score"])), \\',
-     'float(high[0]), D4RL_REF_SCORES[task_of(env_id)], \\', "scores from D4RL's table, not the dataset's own",
-     SCORE),
+    (TD3, 'ref, source = (meta["ref_min_score"], meta["ref_max_score"]), "the dataset',
+     'ref, source = D4RL_REF_SCORES[task_of(env_id)], "the dataset',
+     "scores from D4RL's table, not the dataset's own", SCORE),
+    (BEAR, 'ref, source = (meta["ref_min_score"], meta["ref_max_score"]), "the dataset',
+     'ref, source = D4RL_REF_SCORES[task_of(env_id)], "the dataset',
+     "scores from D4RL's table, not the dataset's own", SCORE),
     (MC, '"hopper": Task("Hopper-v5", -20.272305, 3234.3,', '"hopper": Task("Hopper-v5", -20.272305, 3234.0,',
      "hopper's reference maximum rounded", REF_SCORES),
     (TD3, '"walker2d": (1.629008, 4592.3)', '"walker2d": (1.629008, 4592.0)', "walker2d's reference maximum rounded",
      REF_SCORES),
     # ---- run folders (tests/test_run_folders.py)
-    (TD3, "        saved = read_config(config_path)\n", "        saved = json.load(open(config_path))\n",
-     "config.json used unchecked on --resume", CONFIG),
-    (BEAR, "        wrong = [k for k in saved if k in defaults and parsed[k] != saved[k]]\n", "        wrong = []\n",
-     "config.json values that parse but differ (text for a number) accepted",
-     CONFIG),
-    (TD3, 'for k in ("dataset", "total_updates", "run_name", "env_id", "algo") if k not in saved]',
-     'for k in ("dataset", "total_updates") if k not in saved]', "config.json without algo accepted",
-     CONFIG),
-    (TD3, "            saved[\"total_updates\"] = args.total_updates\n",
-     "            saved[\"total_updates\"] = args.total_updates\n"
-     "            atomic_write(config_path, lambda p: write_text(p, json.dumps(saved, indent=2)))\n",
-     "--total-updates written into config.json before the checkpoint is checked",
+    (TD3, '        if "config" not in ckpt:  # a checkpoint from before', '        if True:  # a checkpoint from before',
+     "--resume takes its flags from config.json, not from the checkpoint", RESUME_FLAGS),
+    (BEAR, '    atomic_write(os.path.join(run.dir, "config.json"), lambda p: write_text(p, json.dumps(run.config, '
+     'indent=2)))\n    atomic_write(os.path.join(run.dir, "progress.csv"),',
+     '    atomic_write(os.path.join(run.dir, "progress.csv"),', "config.json not written again on --resume",
+     RESUME_FLAGS),
+    (TD3, '"total_updates": args.total_updates or ckpt["config"]["total_updates"]})',
+     '"total_updates": ckpt["config"]["total_updates"]})', "--resume ignores a longer --total-updates",
+     RESUME_FLAGS),
+    (BEAR, "    except Exception as e:\n        raise UsageError(f\"cannot load '{path}'",
+     "    except (RuntimeError, OSError) as e:\n        raise UsageError(f\"cannot load '{path}'",
+     "a checkpoint without some key ends in a KeyError traceback", CHECKPOINT),
+    (TD3, 'rows=json.loads(ckpt["rows"])', 'rows=ckpt["rows"]', "the checkpoint's logs not checked when it loads",
      CHECKPOINT),
-    (BEAR, "    except Exception as e:\n        raise UsageError(f\"cannot load '{run.ckpt_path}'",
-     "    except (RuntimeError, OSError) as e:\n        raise UsageError(f\"cannot load '{run.ckpt_path}'",
-     "a checkpoint without some key ends in a KeyError traceback",
-     CHECKPOINT),
-    (TD3, '    if state["step"] > run.args.total_updates:', "    if False:",
+    (TD3, '        if ckpt["step"] > args.total_updates:', "        if False:",
      "a checkpoint past --total-updates accepted", CHECKPOINT),
-    (TD3, '    check_progress(os.path.join(run.dir, "progress.csv"), state["rows"], state["step"])\n', "",
-     "progress.csv not checked on --resume", PROGRESS),
-    (BEAR, "int(r[0]) > step for r in later", "int(r[0]) >= step for r in later",
-     "a second row at the checkpoint's update accepted", PROGRESS),
-    (TD3, "    if run.longer:\n", "    if False:\n", "a longer --total-updates never recorded in config.json",
-     PROGRESS),
-    (TD3, "        os.makedirs(run_dir, exist_ok=True)\n    except OSError as e:",
-     "        os.makedirs(run_dir, exist_ok=True)\n    except ValueError as e:",
-     "an unwritable runs directory ends in a traceback", UNWRITABLE),
-    (BEAR, '        f = open(path, "a+")\n    except OSError as e:',
-     '        f = open(path, "a+")\n    except ValueError as e:',
-     "an unwritable run folder ends in a traceback on --resume", UNWRITABLE),
-    (TD3, "--resume {shlex.quote(run_dir)}", "--resume {run_dir}", "'exists' message's command not shell-quoted",
-     QUOTED),
+    (TD3, '    atomic_write(os.path.join(run.dir, "progress.csv"), lambda p: write_csv(p, state["rows"]))\n    print(',
+     "    print(", "progress.csv left as it is on --resume", PROGRESS),
+    (BEAR, '    except OSError as e:\n        raise UsageError(f"cannot write the run folder',
+     '    except ValueError as e:\n        raise UsageError(f"cannot write the run folder',
+     "an unwritable runs directory or run folder ends in a traceback", UNWRITABLE),
+    (TD3, '--resume {shlex.quote(run.dir)}"\n            if os.path.isfile',
+     '--resume {run.dir}"\n            if os.path.isfile', "'exists' message's command not shell-quoted", QUOTED),
     (BEAR, 'f"{shlex.quote(run.dir)}", flush=True)', 'f"{run.dir}", flush=True)',
      "Ctrl-C's 'continue with' command not shell-quoted",
      QUOTED),
     (MC, "pick = shlex.join(", 'pick = " ".join(', "make_contaminated.py's advice command not shell-quoted",
      QUOTED_MC),
-    (TD3, "        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)\n", "        pass\n", "no lock on the run folder",
+    (TD3, "            fcntl.flock(run.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)\n", "            pass\n",
+     "no lock on the run folder", LIVE),
+    (BEAR, "    run.lock.flush()\n", "    run.lock.flush()\n    run.lock.close()\n", "the lock given back at once",
      LIVE),
-    (BEAR, "    HELD_LOCKS[path] = f\n", "    f.close()\n", "the lock given back at once",
-     LIVE),
-    (TD3, "    lock_run(run_dir)\n    if exists and not overwrite:", "    if exists and not overwrite:",
+    (TD3, '        if os.name != "nt":  # no flock', '        if not new and os.name != "nt":  # no flock',
      "a new run (or --overwrite) does not check the folder's lock", LIVE),
-    (BEAR, "    lock_run(run.dir)\n    try:\n", "    try:\n", "--resume does not check the folder's lock",
+    (BEAR, "        claim_run_dir(run, new=False)\n", "", "--resume does not check the folder's lock",
      LIVE),
     (MC, "if beyond.max(initial=0.0) > ACTION_TOLERANCE and not args.clip_actions:", "if False:",
      "actions far outside the box clipped without a word",
@@ -420,10 +413,18 @@ MUTATIONS += [
      ACTIONS),
     (MC, "> ACTION_TOLERANCE and not args.clip_actions:", "> ACTION_TOLERANCE:", "--clip-actions ignored",
      ACTIONS),
-    (TD3, 'if np.abs(data["actions"]).max() > high.max() + 1e-4:',
-     'if np.abs(data["actions"]).max() > high.max() + 1e-2:',
-     "the trainer accepts actions 1e-2 outside the box",
-     ACTIONS),
+    (TD3, "    if amax > high.max() + 1e-4:", "    if amax > high.max() + 1e-2:",
+     "the trainer accepts actions 1e-2 outside the box", ACTIONS),
+    # ---- the newcomer's path and the run's record (tests/test_td3bc_pp.py)
+    (TD3, "    if not os.path.isfile(path):\n        build = ", "    if True:\n        build = ",
+     "the default dataset built again on every run", NEWCOMER),
+    (TD3, '"--paper", task, setting, "--local"', '"--paper", task, "ER3", "--local"',
+     "the default dataset another setting than its name says", NEWCOMER),
+    (TD3, "is a folder; pass the .npz file itself\" if os.path.isdir(path) else",
+     "is a folder; pass the .npz file itself\" if False else",
+     "a folder given as --dataset reported as not found", FOLDER),
+    (TD3, 'for k in ("torch", "numpy", "gymnasium", "mujoco")}}', 'for k in ("torch", "numpy", "gymnasium")}}',
+     "config.json's machine without the mujoco version", MACHINE),
 ]
 
 IGNORE = shutil.ignore_patterns(".git", "runs", "data", "docs", "experts", "benchmarks", "__pycache__",

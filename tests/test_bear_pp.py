@@ -464,10 +464,7 @@ def test_short_run_files_determinism_and_resume(tmp_path):
     rc, out, err = finish(start(["--dataset", "d.npz", "--run-name", "c", *short], tmp_path))
     assert rc == 0, err
     c = tmp_path / "runs" / "c"
-    (c / "progress.csv").write_text("damaged")  # refused and left alone; once moved away, rebuilt from the checkpoint
-    rc, out, err = finish(start(["--resume", str(c), "--total-updates", "40"], tmp_path))
-    assert rc == 2 and "move it away" in err and (c / "progress.csv").read_text() == "damaged", err
-    (c / "progress.csv").unlink()
+    (c / "progress.csv").write_text("damaged")  # a record: --resume writes it again from the checkpoint
     rc, out, err = finish(start(["--resume", str(c), "--total-updates", "40"], tmp_path))
     assert rc == 0, err
     assert "resumed" in out
@@ -539,9 +536,10 @@ def test_closed_form_gp_gives_same_losses_over_100_updates(float64):
 
 
 
-def test_gp_closed_form_is_the_default_and_older_runs_resume_with_double_backward(tmp_path, monkeypatch):
+def test_gp_closed_form_is_the_default_and_resume_takes_the_checkpoints_flags(tmp_path, monkeypatch):
     """A new run uses the closed form (--gp-closed-form, still accepted; --no-gp-closed-form: double backward);
-    a run whose config.json predates that default (no gp_closed_form key) or says false resumes as it started."""
+    --resume takes the flags in checkpoint.pt (config.json is a record), or for a checkpoint from before the
+    flags were saved in it those of config.json, which then has to hold every flag."""
     assert bear_pp.parse_args([]).gp_closed_form is True and bear_pp.parse_args(["--gp-closed-form"]).gp_closed_form
     assert bear_pp.parse_args(["--no-gp-closed-form"]).gp_closed_form is False
     write_dataset(str(tmp_path / "d.npz"), n=400)
@@ -549,12 +547,19 @@ def test_gp_closed_form_is_the_default_and_older_runs_resume_with_double_backwar
     short = RUN_FLAGS[:i] + ["--total-updates", "2"] + RUN_FLAGS[i + 2:]
     rc, out, err = finish(start(["--dataset", "d.npz", "--run-name", "new", *short], tmp_path))
     assert rc == 0, err
-    path = tmp_path / "runs" / "new" / "config.json"
+    path, ckpt_path = tmp_path / "runs" / "new" / "config.json", str(tmp_path / "runs" / "new" / "checkpoint.pt")
     config = json.loads(path.read_text())
     assert config["gp_closed_form"] is True
+    path.write_text(json.dumps(dict(config, gp_closed_form=False)))  # an edited record changes nothing
     monkeypatch.chdir(tmp_path)  # the run's config.json names its dataset relative to where it started
-    for saved in ("absent", False, True):
-        old = {k: v for k, v in config.items() if k != "gp_closed_form"}
-        path.write_text(json.dumps(old if saved == "absent" else dict(old, gp_closed_form=saved)))
+    good = torch.load(ckpt_path, weights_only=True)
+    for saved in (False, True, "old checkpoint"):
+        if saved == "old checkpoint":
+            torch.save({k: v for k, v in good.items() if k != "config"}, ckpt_path)
+        else:
+            torch.save(dict(good, config=json.dumps(dict(config, gp_closed_form=saved))), ckpt_path)
         run = bear_pp.open_run(bear_pp.parse_args(["--resume", str(path.parent)]), "bear_pp")
         assert run.args.gp_closed_form is (saved is True), saved
+    path.write_text(json.dumps({k: v for k, v in config.items() if k != "init"}))
+    with pytest.raises(bear_pp.UsageError, match=r"lacks the flags \['init'\]"):
+        bear_pp.open_run(bear_pp.parse_args(["--resume", str(path.parent)]), "bear_pp")

@@ -1,8 +1,9 @@
 """Run folders of both trainers, and make_contaminated.py's action box, as a user meets them: a damaged
-config.json, checkpoint.pt or progress.csv on --resume, a runs directory that cannot be written, a
-folder whose path needs quoting, and a folder that a live process is writing. Each ends in one line
-(`error: ...`, exit code 2) with nothing in the folder changed, or in a command that works when
-pasted. Wrong edits these tests catch: tests/mutations.py."""
+checkpoint.pt on --resume, a damaged config.json or progress.csv (records, written again from the
+checkpoint), a runs directory that cannot be written, a folder whose path needs quoting, and a folder
+that a live process is writing. Each ends in one line (`error: ...`, exit code 2) with nothing in the
+folder changed, in a run that goes on as if nothing happened, or in a command that works when pasted.
+Wrong edits these tests catch: tests/mutations.py."""
 import json
 import os
 import shlex
@@ -89,39 +90,30 @@ CONFIG_DAMAGE = {
     "cut short": lambda text, cfg: text[: len(text) // 2],
     "not UTF-8": lambda text, cfg: "\udcff" + text,
     "a JSON list": lambda text, cfg: "[1, 2]",
-    "no total_updates": lambda text, cfg: json.dumps({k: v for k, v in cfg.items() if k != "total_updates"}),
-    "no algo": lambda text, cfg: json.dumps({k: v for k, v in cfg.items() if k != "algo"}),
-    "batch_size 25.5": lambda text, cfg: json.dumps(dict(cfg, batch_size=25.5)),
-    "tau as text": lambda text, cfg: json.dumps(dict(cfg, tau="0.005")),
-    "run_name a list": lambda text, cfg: json.dumps(dict(cfg, run_name=["a"])),
-    "gp_actions unknown": lambda text, cfg: json.dumps(dict(cfg, gp_actions="other")),
-    "seed null": lambda text, cfg: json.dumps(dict(cfg, seed=None)),
-    "cr a number": lambda text, cfg: json.dumps(dict(cfg, cr=1)),
-    "dataset_metadata a list": lambda text, cfg: json.dumps(dict(cfg, dataset_metadata=[1])),
+    "batch_size edited": lambda text, cfg: json.dumps(dict(cfg, batch_size=25.5)),
 }
 
 
 @TRAINERS
-def test_damaged_config_json_is_refused_and_nothing_changes(module, finished, tmp_path):
-    """Pins --resume refusing a damaged config.json in one line, nothing written, not a traceback.
+def test_resume_takes_its_flags_from_the_checkpoint_and_writes_config_json_again(module, finished, tmp_path):
+    """Pins --resume reading the run's flags from checkpoint.pt: config.json is the run's record, not its input.
 
-    --resume reads config.json as the run's flags: a file that is not a JSON object with the keys
-    every run writes and a valid value for each flag is refused in one line, before anything is
-    written (also with --total-updates, which would record itself in config.json)."""
-    d = copy_run(finished[module][10], tmp_path)
-    path = os.path.join(d, "config.json")
-    with open(path) as f:
-        text = f.read()
+    A damaged or edited config.json neither stops --resume nor changes the run: the resumed run is the
+    run made in one go, and config.json is written again from the checkpoint (with the new length)."""
+    with open(os.path.join(finished[module][20], "progress.csv"), newline="") as f:
+        one_go = f.read()
     for name, damage in CONFIG_DAMAGE.items():
+        d = copy_run(finished[module][10], tmp_path, name.replace(" ", "_"))
+        path = os.path.join(d, "config.json")
+        with open(path) as f:
+            text = f.read()
         with open(path, "w", errors="surrogateescape") as f:
             f.write(damage(text, json.loads(text)))
-        before = snapshot(d)
-        refused(module, ["--resume", d, "--total-updates", "20"], "config.json' is damaged")
-        assert snapshot(d) == before, name
-    with open(path, "w") as f:
-        f.write(text[: len(text) // 2])
-    rc, _, err = cli(module, "--resume", d)  # as a user meets it (was: a JSONDecodeError traceback)
-    one_line_exit_2(rc, err, "is damaged")
+        assert module.main(["--resume", d, "--total-updates", "20"]) == 0, name
+        with open(os.path.join(d, "progress.csv"), newline="") as f:
+            assert f.read() == one_go, name
+        with open(path) as f:
+            assert json.load(f) == dict(json.loads(text), total_updates=20, resume=d), name
 
 
 def torch_file(path, obj):
@@ -157,38 +149,27 @@ def test_damaged_checkpoint_is_refused_and_nothing_changes(module, finished, tmp
 
 
 @TRAINERS
-def test_progress_csv_must_be_the_checkpoints(module, finished, tmp_path):
-    """Pins --resume taking only its checkpoint's progress.csv (plus later rows): no edited log is lost.
+def test_progress_csv_is_written_again_from_the_checkpoint(module, finished, tmp_path):
+    """Pins --resume rebuilding progress.csv from the checkpoint's rows: whatever the file holds, the run's log is kept.
 
-    progress.csv on --resume: the checkpoint's rows, then rows past its update (evaluations after it,
-    made again) are fine; a damaged, edited or foreign file is refused in one line and left as it is."""
-    d = copy_run(finished[module][10], tmp_path)
-    path = os.path.join(d, "progress.csv")
+    progress.csv on --resume, damaged, edited, another run's or holding rows past the checkpoint (evaluations
+    made after it, made again), is written again from the checkpoint: the resumed run's file is the run's own."""
+    path = os.path.join(finished[module][10], "progress.csv")
     with open(path, newline="") as f:
         mine = f.read()
     with open(os.path.join(finished[module][20], "progress.csv"), newline="") as f:
         longer = f.read()
     header, row10 = mine.splitlines(keepends=True)
     row20 = longer.splitlines(keepends=True)[2]
-    damages = {"garbage": "damaged", "not UTF-8": "\udcff" + mine, "no rows": header,
-               "a column renamed": mine.replace("eval/return,", "eval/ret,", 1),
-               "a value edited": header + row10.replace(",", ",9", 1),
-               "the checkpoint's row twice": mine + row10,
-               "a later row cut short": mine + row20[: len(row20) // 2] + "\r\n",
-               "another run's": longer.replace(row10, row20)}
+    damages = {"garbage": "damaged", "a value edited": header + row10.replace(",", ",9", 1),
+               "another run's": longer.replace(row10, row20), "a row past the checkpoint": mine + row20}
     for name, text in damages.items():
-        with open(path, "w", newline="", errors="surrogateescape") as f:
+        d = copy_run(finished[module][10], tmp_path, name.replace(" ", "_").replace("'", ""))
+        with open(os.path.join(d, "progress.csv"), "w", newline="") as f:
             f.write(text)
-        before = snapshot(d)
-        refused(module, ["--resume", d, "--total-updates", "20"], "move it away")
-        assert snapshot(d) == before, name
-    with open(path, "w", newline="") as f:  # stopped after an evaluation past its last checkpoint
-        f.write(mine + row20)
-    assert module.main(["--resume", d, "--total-updates", "20"]) == 0
-    with open(path, newline="") as f:
-        assert f.read() == longer  # the same rows as the run made in one go
-    with open(os.path.join(d, "config.json")) as f:
-        assert json.load(f)["total_updates"] == 20  # recorded once the checkpoint had loaded
+        assert module.main(["--resume", d, "--total-updates", "20"]) == 0
+        with open(os.path.join(d, "progress.csv"), newline="") as f:
+            assert f.read() == longer, name  # the same rows as the run made in one go
 
 
 # ---------------------------------------------------------------- a runs directory that cannot be written
@@ -201,7 +182,7 @@ def test_unwritable_runs_dir_is_one_line(module, data, tmp_path, monkeypatch):
     blocker = tmp_path / "a-file"
     blocker.write_text("")
     rc, _, err = cli(module, "--dataset", data, "--runs-dir", str(blocker / "runs"), *FAST)
-    one_line_exit_2(rc, err, "cannot create the run folder")
+    one_line_exit_2(rc, err, "cannot write the run folder")
     makedirs = os.makedirs
 
     def denied(path, *args, **kwargs):
@@ -219,7 +200,7 @@ def test_unwritable_runs_dir_is_one_line(module, data, tmp_path, monkeypatch):
         return open(path, *args, **kwargs)
     monkeypatch.setattr(module, "open", read_only, raising=False)
     before = snapshot(d)
-    refused(module, ["--resume", d, "--total-updates", "20"], "cannot write in the run folder")
+    refused(module, ["--resume", d, "--total-updates", "20"], "cannot write the run folder")
     assert snapshot(d) == before
 
 

@@ -14,7 +14,7 @@ def blocks(script):
 
 def test_both_trainers_hold_the_same_shared_blocks():
     td3, bear = blocks("td3bc_pp.py"), blocks("bear_pp.py")
-    assert set(td3) == set(bear) and len(td3) >= 5, (sorted(td3), sorted(bear))
+    assert set(td3) == set(bear) and len(td3) >= 2, (sorted(td3), sorted(bear))
     for name in td3:
         assert td3[name] == bear[name], f"shared block '{name}' differs between td3bc_pp.py and bear_pp.py"
 

@@ -309,10 +309,7 @@ def test_interrupted_run_resumes_to_the_same_rows(dataset, tmp_path, monkeypatch
     assert [r["step"] for r in read_csv(os.path.join(b, "progress.csv"))] == ["100"]
     assert not os.path.exists(os.path.join(b, "policy.pt"))
     with open(os.path.join(b, "progress.csv"), "w") as f:
-        f.write("damaged")  # refused, left as it is (test_run_folders.py); once moved away, rebuilt from the checkpoint
-    with pytest.raises(T.UsageError, match="move it away"):
-        T.main(["--resume", b])
-    os.remove(os.path.join(b, "progress.csv"))
+        f.write("damaged")  # --resume writes progress.csv again from the checkpoint's rows
     assert T.main(["--resume", b]) == 0
     assert open(os.path.join(a, "progress.csv")).read() == open(os.path.join(b, "progress.csv")).read()
 
@@ -376,8 +373,8 @@ def test_existing_run_dir_and_missing_resume(tmp_path, dataset):
         T.main(["--dataset", dataset, "--runs-dir", str(tmp_path / "runs"), "--run-name", "x"])
     with pytest.raises(T.UsageError, match="not a run folder"):
         T.main(["--resume", str(tmp_path / "nothing")])
-    with pytest.raises(T.UsageError, match="required"):
-        T.main([])
+    with pytest.raises(T.UsageError, match="is a folder; pass the .npz file itself"):
+        T.main(["--dataset", str(tmp_path / "runs"), "--runs-dir", str(tmp_path / "runs")])
 
 
 @pytest.mark.parametrize("flags", [["--dataset", "no.npz"], ["--batch-size", "abc"], ["--gp-actions", "other"]])
@@ -427,10 +424,11 @@ def test_closed_form_gp_gives_same_losses_over_100_updates():
         assert np.allclose(row_a, row_b, rtol=1e-5, atol=1e-5)
 
 
-def test_gp_closed_form_is_the_default_and_older_runs_resume_with_double_backward(dataset, tmp_path, monkeypatch):
+def test_gp_closed_form_is_the_default_and_resume_takes_the_checkpoints_flags(dataset, tmp_path, monkeypatch):
     """update() takes the closed form in a new run (--gp-closed-form, still accepted) and double backward with
-    --no-gp-closed-form; a run whose config.json predates that default (no gp_closed_form key) or says false
-    resumes with double backward, one that says true with the closed form."""
+    --no-gp-closed-form; --resume takes the flags the checkpoint holds (config.json is a record), a checkpoint
+    from before the flags were saved in it those of config.json, which must hold every flag (older runs:
+    benchmarks/migrate_configs.py completes them)."""
     assert T.parse_args(["--gp-closed-form"]).gp_closed_form and not T.parse_args(["--no-gp-closed-form"]).gp_closed_form
     used, real = [], T.gradient_penalty
     monkeypatch.setattr(T, "gradient_penalty", lambda *a: used.append(a[4]) or real(*a))
@@ -440,16 +438,29 @@ def test_gp_closed_form_is_the_default_and_older_runs_resume_with_double_backwar
     used.clear()
     run(dataset, tmp_path, "double", "--total-updates", "5", "--no-gp-closed-form", *flags)
     assert used == [False]
-    path = os.path.join(new, "config.json")
-    config = json.load(open(path))
-    for saved in ("absent", False, True):
-        old = {k: v for k, v in config.items() if k != "gp_closed_form"}
-        with open(path, "w") as f:
-            json.dump(old if saved == "absent" else dict(old, gp_closed_form=saved), f)
+    path, ckpt_path = os.path.join(new, "config.json"), os.path.join(new, "checkpoint.pt")
+    recorded = json.load(open(path))
+    with open(path, "w") as f:
+        json.dump(dict(recorded, gp_closed_form=False), f)  # an edited record changes nothing
+    for saved in (False, True, "old checkpoint"):
+        ckpt = torch.load(ckpt_path, weights_only=True)
+        config = json.loads(ckpt["config"])
+        if saved == "old checkpoint":
+            with open(path, "w") as f:
+                json.dump(dict(config, gp_closed_form=False), f)
+            ckpt.pop("config")
+        else:
+            ckpt["config"] = json.dumps(dict(config, gp_closed_form=saved))
+        torch.save(ckpt, ckpt_path)
         used.clear()
         assert T.main(["--resume", new, "--total-updates", str(config["total_updates"] + 5)]) == 0
-        config["total_updates"] += 5
         assert used == [saved is True], saved
+    with open(path, "w") as f:
+        json.dump({k: v for k, v in recorded.items() if k != "gp_closed_form"}, f)
+    ckpt = torch.load(ckpt_path, weights_only=True)
+    torch.save({k: v for k, v in ckpt.items() if k != "config"}, ckpt_path)
+    with pytest.raises(T.UsageError, match=r"lacks the flags \['gp_closed_form'\]"):
+        T.main(["--resume", new, "--total-updates", "100"])
 
 
 def test_state_normalisation_is_td3bc_s(dataset, tmp_path):
@@ -487,6 +498,51 @@ def test_resume_refuses_another_dataset_at_the_same_path(dataset, tmp_path):
         T.main(["--resume", d, "--total-updates", "40"])
 
 # ---------------------------------------------------------------- the newcomer's path
+def test_no_dataset_builds_the_labs_dataset_once_and_reuses_it(tmp_path, monkeypatch, capsys):
+    """With no --dataset, the run trains on docs/lab.md Part 1's dataset (hopper ER5), built under data/ by
+    make_contaminated.py from the bundled experts the first time, saying so in one line, and reused after
+    that (here at 2,000 transitions instead of 50,000, to be quick)."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(T, "DEFAULT_DATASET", ("hopper", "ER5", 2000))
+    short = [*FAST, "--total-updates", "2", "--eval-every", "2"]
+    assert T.main(["--run-name", "first", *short]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == ("no --dataset: building data/hopper-ER5-2k.npz (hopper ER5, 2000 transitions from the bundled "
+                      "experts) once; later runs reuse it")
+    path = tmp_path / "data" / "hopper-ER5-2k.npz"
+    config = json.load(open(tmp_path / "runs" / "first" / "config.json"))
+    assert config["dataset"] == "data/hopper-ER5-2k.npz" and config["dataset_metadata"]["setting"] == "expert-random-50"
+    assert config["dataset_metadata"]["counts"]["total"] == 2000
+    built = path.stat().st_mtime_ns
+    assert T.main(["--run-name", "second", *short]) == 0
+    assert capsys.readouterr().out.splitlines()[0] == "no --dataset: using data/hopper-ER5-2k.npz, built before"
+    assert path.stat().st_mtime_ns == built
+    assert T.main(["--resume", "runs/second", "--total-updates", "4"]) == 0  # the recorded path: no new build
+
+
+def test_a_trainer_copied_alone_says_what_to_pass(tmp_path):
+    """Copied without make_contaminated.py beside it, the trainer with no --dataset says in one line to pass one."""
+    shutil.copyfile(os.path.join(ROOT, "td3bc_pp.py"), tmp_path / "td3bc_pp.py")
+    p = subprocess.run([sys.executable, "td3bc_pp.py"], capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 2 and p.stdout == "" and p.stderr.count("\n") == 1, p.stderr
+    assert p.stderr.startswith("error: pass --dataset PATH") and "make_contaminated.py" in p.stderr
+    assert sorted(os.listdir(tmp_path)) == ["td3bc_pp.py"]
+
+
+def test_config_json_records_the_machine(dataset, tmp_path):
+    """A run repeats exactly only on one machine with one set of versions: config.json says which."""
+    import platform
+    import gymnasium
+    import mujoco
+    d = run(dataset, tmp_path, "m", "--total-updates", "2", "--eval-every", "2")
+    m = json.load(open(os.path.join(d, "config.json")))["machine"]
+    assert m["torch"] == torch.__version__ and m["numpy"] == np.__version__ and m["python"] == platform.python_version()
+    assert m["gymnasium"] == gymnasium.__version__ and m["mujoco"] == mujoco.__version__
+    assert isinstance(m["cpu"], str) and m["cpu"] and m["gpu"] is None
+    if os.path.isfile("/proc/cpuinfo"):
+        assert f"model name\t: {m['cpu']}" in open("/proc/cpuinfo").read()
+
+
 def test_ctrl_c_saves_a_checkpoint_and_the_resumed_run_equals_an_uninterrupted_one(dataset, tmp_path, monkeypatch):
     """SIGINT during update 30 (no --save-every checkpoint yet): the update finishes, checkpoint.pt
     is written, main() returns 130; --resume then gives the uninterrupted run's progress.csv."""
