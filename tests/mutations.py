@@ -427,8 +427,8 @@ MUTATIONS += [
      "config.json's machine without the mujoco version", MACHINE),
 ]
 
-IGNORE = shutil.ignore_patterns(".git", "runs", "data", "docs", "experts", "benchmarks", "__pycache__",
-                                ".pytest_cache", ".benchmarks", "*.pyc")
+IGNORE = shutil.ignore_patterns(".git", "runs", "data", "docs", "benchmarks", "__pycache__",  # experts/ (1.8 MB):
+                                ".pytest_cache", ".benchmarks", "*.pyc")  # the default dataset is built from them
 
 
 def read_checked(path, old):
