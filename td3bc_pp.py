@@ -566,12 +566,13 @@ def open_run(args, script):
     if args.resume:
         claim_run_dir(run, new=False)
         ckpt = read_checkpoint(run)
-        args = argparse.Namespace(**{**{k: ckpt["config"][k] for k in vars(args)}, "resume": run.dir, "device":
-                                     args.device, "total_updates": args.total_updates or ckpt["config"]["total_updates"]})
+        longer = {} if args.total_updates is None else {"total_updates": args.total_updates}
+        args = argparse.Namespace(**{**{k: ckpt["config"][k] for k in vars(args)}, "resume": run.dir,
+                                     "device": args.device, **longer})
         if ckpt["step"] > args.total_updates:
             raise UsageError(f"'{run.dir}/checkpoint.pt' is at update {ckpt['step']}, past --total-updates "
                              f"{args.total_updates}; pass --total-updates {ckpt['step']} or more")
-    args.total_updates = args.total_updates or 1_000_000
+    args.total_updates = 1_000_000 if args.total_updates is None else args.total_updates
     check_flags(args)
     torch.set_num_threads(args.threads)
     args.dataset = args.dataset or default_dataset()
@@ -645,7 +646,8 @@ def read_checkpoint(run):
             with open(os.path.join(run.dir, "config.json")) as f:
                 ckpt["config"] = f.read()
         ckpt.update(step=int(ckpt["step"]), rows=json.loads(ckpt["rows"]), q_history=json.loads(ckpt["q_history"]),
-                    config=json.loads(ckpt["config"]), rng_cpu=ckpt["rng_cpu"].cpu())  # map_location moved it
+                    config=json.loads(ckpt["config"]), stats=dict(ckpt["stats"]),
+                    rng_cpu=ckpt["rng_cpu"].cpu())  # map_location moved it
         if missing := set(vars(parse_args([]))) - set(ckpt["config"]):
             raise ValueError(f"its config lacks the flags {sorted(missing)}")
     except Exception as e:

@@ -245,8 +245,8 @@ MUTATIONS += [
      "default GP period 4 instead of the paper's N = 5", DEFAULTS),
     (TD3, "alpha, gp_lambda = 2.5, 1.0", "alpha, gp_lambda = 2.5, 0.1",
      "unset lambda_GP resolves to relocate's 0.1", DEFAULTS),
-    (TD3, "args.total_updates = args.total_updates or 1_000_000", "args.total_updates = args.total_updates or "
-     "100_000", "default length 100k instead of the paper's 1M updates", DEFAULTS),
+    (TD3, "args.total_updates = 1_000_000 if args.total_updates is None", "args.total_updates = 100_000 if "
+     "args.total_updates is None", "default length 100k instead of the paper's 1M updates", DEFAULTS),
     (TD3, '"door": (0.5, 1.0)', '"door": (0.2, 1.0)', "--preset paper: door alpha 0.2 (hammer's) instead of 0.5",
      DEFAULTS),
     (TD3, 'g.add_argument("--normalize-states", action=argparse.BooleanOptionalAction, default=True)',
@@ -373,8 +373,7 @@ MUTATIONS += [
      'indent=2)))\n    atomic_write(os.path.join(run.dir, "progress.csv"),',
      '    atomic_write(os.path.join(run.dir, "progress.csv"),', "config.json not written again on --resume",
      RESUME_FLAGS),
-    (TD3, '"total_updates": args.total_updates or ckpt["config"]["total_updates"]})',
-     '"total_updates": ckpt["config"]["total_updates"]})', "--resume ignores a longer --total-updates",
+    (TD3, '"device": args.device, **longer})', '"device": args.device})', "--resume ignores a longer --total-updates",
      RESUME_FLAGS),
     (BEAR, "    except Exception as e:\n        raise UsageError(f\"cannot load '{path}'",
      "    except (RuntimeError, OSError) as e:\n        raise UsageError(f\"cannot load '{path}'",
