@@ -333,7 +333,7 @@ def bad(tmp_path, dataset, *flags, match):
 @pytest.mark.parametrize("flags,match", [
     (["--batch-size", "0"], "batch-size"), (["--tau", "2"], "tau"), (["--gp-lambda", "-1"], "gp-lambda"),
     (["--discount", "1"], "discount"), (["--top-percent", "0"], "top-percent"), (["--gp-every", "0"], "gp-every"),
-    (["--alpha", "nan"], "alpha"), (["--eval-episodes", "0"], "eval-episodes"),
+    (["--alpha", "nan"], "alpha"), (["--eval-episodes", "0"], "eval-episodes"), (["--total-updates", "0"], "total-updates"),
     (["--env-id", "NoSuchEnv-v9", "--allow-env-mismatch"], "cannot make env"),
     (["--env-id", "Walker2d-v5"], "recorded in Hopper-v5 but --env-id is Walker2d-v5"),
     (["--env-id", "Walker2d-v5", "--allow-env-mismatch"], "dim"),
