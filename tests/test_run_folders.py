@@ -167,6 +167,9 @@ def test_progress_csv_is_written_again_from_the_checkpoint(module, finished, tmp
         d = copy_run(finished[module][10], tmp_path, name.replace(" ", "_").replace("'", ""))
         with open(os.path.join(d, "progress.csv"), "w", newline="") as f:
             f.write(text)
+        assert module.main(["--resume", d]) == 0  # nothing left to train: the checkpoint's rows alone
+        with open(os.path.join(d, "progress.csv"), newline="") as f:
+            assert f.read() == mine, name
         assert module.main(["--resume", d, "--total-updates", "20"]) == 0
         with open(os.path.join(d, "progress.csv"), newline="") as f:
             assert f.read() == longer, name  # the same rows as the run made in one go
