@@ -209,12 +209,9 @@ def names_above_banner_defined_below(path):
 def test_banner_names_every_name_the_method_calls_from_below_it(script):
     """Copying only the part above the banner does not run: the banner lists what it calls from below."""
     names, src = names_above_banner_defined_below(os.path.join(ROOT, script))
-    banner = re.search(r"# Infrastructure a reader can skip.*?# =+", src, flags=re.S).group(0)
-    listed = set(re.search(r"call \w+ names defined below \(([^)]*)\)", banner.replace("\n# ", " ")).group(1)
-                 .replace(" ", "").split(","))
-    assert listed == names and f"`python {script}` starts at" in banner.replace("\n# ", " ")
-    words = {"ten": 10, "eleven": 11, "twelve": 12, "nine": 9}
-    assert words[re.search(r"call (\w+) names", banner.replace("\n# ", " ")).group(1)] == len(names)
+    banner = re.search(r"# Infrastructure a reader can skip.*?# =+", src, flags=re.S).group(0).replace("\n# ", " ")
+    listed = re.search(r"The method above calls ([^;]*);", banner).group(1).replace(" and ", ", ")
+    assert {n.strip() for n in listed.split(",")} == names and f"`python {script}` starts at" in banner
 
 
 def cost_column():
