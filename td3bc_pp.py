@@ -27,6 +27,7 @@ import sys
 import threading
 import time
 from importlib.metadata import version
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -76,9 +77,6 @@ def parse_args(argv=None):
     g = p.add_argument_group("data and run")
     g.add_argument("--dataset", type=str, default=None, help="contaminated-v1 .npz (make_contaminated.py); none: "
                    "data/hopper-ER5-50k.npz, docs/lab.md's, built once from the bundled experts")
-    g.add_argument("--env-id", type=str, default=None, help="evaluation env; default: the dataset's metadata")
-    g.add_argument("--allow-env-mismatch", action="store_true",
-                   help="evaluate in an --env-id other than the dataset's (scores use that env's D4RL refs)")
     g.add_argument("--run-name", type=str, default=None, help="default: <setting>__td3bc_pp__<seed>__<time>")
     g.add_argument("--runs-dir", type=str, default="runs")
     g.add_argument("--resume", type=str, default=None, help="RUN_DIR: continue it with the flags in its checkpoint")
@@ -94,20 +92,28 @@ def parse_args(argv=None):
     g.add_argument("--eval-every", type=int, default=5000)
     g.add_argument("--eval-episodes", type=int, default=10)
     g.add_argument("--save-every", type=int, default=50_000, help="checkpoint every N updates (0: never)")
-    g.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=False)
-    g.add_argument("--track", action=argparse.BooleanOptionalAction, default=False, help="log to wandb")
-    g.add_argument("--wandb-project", type=str, default="td3bc-pp")
     return p.parse_args(argv)
+
+
+def check_flags(args):
+    positive = ["total_updates", "batch_size", "policy_freq", "gp_every", "gp_repeats", "eval_every", "threads",
+                "eval_episodes"]
+    non_negative = ["alpha", "gp_lambda", "gp_k", "policy_noise", "noise_clip", "lr_actor", "lr_critic",
+                    "save_every", "diag_size"]
+    check_numbers(args, positive, non_negative)
+    if args.top_percent is not None and not 0 < args.top_percent <= 100:
+        raise UsageError(f"--top-percent must be in (0, 100], got {args.top_percent}")
 
 
 def resolve_preset(args, env_id):
     """--preset paper fills alpha and lambda_GP from Table 7 unless given explicitly."""
     alpha, gp_lambda = 2.5, 1.0
+    task = env_id.split("-")[0].lower().removeprefix("adroithand")  # 'Walker2d-v5': walker2d; 'AdroitHandDoor-v1': door
     if args.preset == "paper":
-        if task_of(env_id) not in PAPER_PRESETS:
-            raise UsageError(f"--preset paper has no values for task '{task_of(env_id)}' ({env_id}); "
+        if task not in PAPER_PRESETS:
+            raise UsageError(f"--preset paper has no values for task '{task}' ({env_id}); "
                              f"known: {', '.join(PAPER_PRESETS)}; set --alpha and --gp-lambda instead")
-        alpha, gp_lambda = PAPER_PRESETS[task_of(env_id)]
+        alpha, gp_lambda = PAPER_PRESETS[task]
     args.alpha = alpha if args.alpha is None else args.alpha
     args.gp_lambda = gp_lambda if args.gp_lambda is None else args.gp_lambda
 
@@ -139,6 +145,9 @@ class Actor(nn.Module):
 
     def forward(self, s):
         return self.max_action * torch.tanh(self.net(s))
+
+
+# policy.pt: act_dim outputs; action = max_action * tanh(output)
 
 
 class Critic(nn.Module):
@@ -283,6 +292,15 @@ def update(it, batch, nets, opts, args, max_action):
 # ----------------------------------------------------------------------------------------------
 # 4. Evaluation and the paper's diagnostics (Fig. 3, 4, 6)
 # ----------------------------------------------------------------------------------------------
+CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
+              "losses/critic", "losses/actor", "losses/gp", "losses/bc", "values/q_mean",
+              "gp/grad_norm_mean", "gp/grad_norm_max", "cr/weight_mean",
+              "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
+              "diag/q_expert_mean", "diag/q_nonexpert_mean",
+              "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert", "eval/episode_returns"]
+POLICY_OUTPUT, POLICY_HEADS = "tanh", 1
+
+
 def evaluate(actor, env, episodes, seed, obs_mean, obs_std, device):
     """Returns of deterministic episodes; episode i of every evaluation starts from env seed seed + i."""
     returns = []
@@ -372,9 +390,8 @@ def main(argv=None):
     nets = {"actor": actor, "critic": critic, "actor_t": actor_t, "critic_t": critic_t}
     opts = {"actor": torch.optim.Adam(actor.parameters(), lr=args.lr_actor),
             "critic": torch.optim.Adam(critic.parameters(), lr=args.lr_critic)}
-    state = load_checkpoint(run, nets, opts)  # step 0 and empty logs for a new run
-
-    log = Logger(run, state["step"])
+    saved = {**nets, **{"opt_" + k: o for k, o in opts.items()}}  # what a checkpoint holds, with the RNG and logs
+    state = load_checkpoint(run, saved)  # step 0 and empty logs for a new run
     with StopOnSignal() as stop:
         for it in range(state["step"] + 1, args.total_updates + 1):
             idx = torch.randint(0, n, (args.batch_size,), device=device)
@@ -383,44 +400,24 @@ def main(argv=None):
             if it % args.eval_every == 0 or it == args.total_updates:
                 returns = evaluate(actor, run.env, args.eval_episodes, args.seed + 100, obs_mean, obs_std, device)
                 diag, qs = diagnostics(actor, critic, held)
-                row = log.evaluation(state, it, returns, diag, qs)  # progress.csv; columns: docs/formats.md
+                row = log_evaluation(run, state, it, returns, diag, qs)  # progress.csv; columns: docs/formats.md
                 print(f"update {it:>8}  return {row['eval/return']:9.1f}  normalized {row['eval/normalized_score']:6.1f}"
                       f"  critic {row['losses/critic']:8.3f}  |grad_a Q1(pi)| {diag['diag/grad_norm_policy_nonexpert']:7.3f}"
-                      f"  gp {row.get('losses/gp', 0.0):.4f}  SPS {log.sps:.0f}", flush=True)
+                      f"  gp {row.get('losses/gp', 0.0):.4f}  SPS {run.sps:.0f}", flush=True)
             if stop.requested or (args.save_every and (it % args.save_every == 0 or it == args.total_updates)):
-                save_checkpoint(run, it, nets, opts, state)  # at the end too, so a run can be extended
+                save_checkpoint(run, it, saved, state)  # at the end too, so a run can be extended
             if stop.requested:
                 return stop.exit(run, it)
-    save_policy(run, actor, obs_mean, obs_std, state)
-    log.close()
+    save_policy(run, actor, obs_mean, obs_std, state)  # and release the run folder
     return 0
 
 
 # ==============================================================================================
-# Infrastructure a reader can skip: flag and data checks, the run folder, checkpoints, logging and
-# signals. The method above calls ArgumentParser, UsageError, task_of, open_run, load_checkpoint,
-# save_checkpoint, save_policy, Logger, accumulate and StopOnSignal; `python td3bc_pp.py` starts at
-# cli(), the last function. Sections 2-4 alone (networks, the update, evaluation) need only torch.
+# Infrastructure a reader can skip: the dataset file and its checks, the env, the run folder, checkpoints,
+# logging and signals. The method above calls ArgumentParser, UsageError, check_numbers, open_run,
+# load_checkpoint, save_checkpoint, log_evaluation, accumulate, save_policy and StopOnSignal; `python
+# td3bc_pp.py` starts at cli(), the last function. Sections 2-4 alone need only torch.
 # ==============================================================================================
-def check_flags(args):
-    positive = ["total_updates", "batch_size", "policy_freq", "gp_every", "gp_repeats", "eval_every", "threads",
-                "eval_episodes"]
-    non_negative = ["alpha", "gp_lambda", "gp_k", "policy_noise", "noise_clip", "lr_actor", "lr_critic",
-                    "save_every", "diag_size"]
-    check_numbers(args, positive, non_negative)
-    if args.top_percent is not None and not 0 < args.top_percent <= 100:
-        raise UsageError(f"--top-percent must be in (0, 100], got {args.top_percent}")
-
-
-CSV_FIELDS = ["step", "eval/return", "eval/return_std", "eval/normalized_score",
-              "losses/critic", "losses/actor", "losses/gp", "losses/bc", "values/q_mean",
-              "gp/grad_norm_mean", "gp/grad_norm_max", "cr/weight_mean",
-              "diag/divergence_p75_expert", "diag/divergence_p75_nonexpert",
-              "diag/q_expert_mean", "diag/q_nonexpert_mean",
-              "diag/grad_norm_policy_expert", "diag/grad_norm_policy_nonexpert", "eval/episode_returns"]
-POLICY_OUTPUT, POLICY_HEADS = "tanh", 1  # policy.pt: act_dim outputs; action = max_action * tanh(output)
-
-
 # ---- shared: checks, the dataset, the run folder, checkpoints, logging, signals ---------------
 class UsageError(Exception):
     """A problem the user can fix: cli() prints it as one line and exits with code 2."""
@@ -442,108 +439,69 @@ def check_numbers(args, positive, non_negative):
         raise UsageError("--device cuda was asked for but CUDA is not available; use --device cpu")
 
 
-def task_of(env_id):
-    """'Walker2d-v5' -> 'walker2d', 'AdroitHandDoor-v1' -> 'door'."""
-    return env_id.split("-")[0].lower().removeprefix("adroithand")
-
-
-DATASET_KEYS = {"observations": np.float32, "actions": np.float32, "rewards": np.float32,
-                "next_observations": np.float32, "terminals": np.bool_, "timeouts": np.bool_, "is_expert": np.bool_}
-# D4RL's reference scores, normalised score = 100 (R - min) / (max - min): make_contaminated.py writes them
-# into each dataset's metadata; this table serves an --env-id other than the dataset's.
-D4RL_REF_SCORES = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0),
-                   "walker2d": (1.629008, 4592.3), "door": (-56.512833, 2880.5693087298737),
-                   "hammer": (-274.856578, 12794.134825156867), "pen": (96.262799, 3076.8331017826877),
-                   "relocate": (-6.425911, 4233.877797728884)}
-LOCK_FILE = "run.lock"  # in each run folder: the pid of the process writing it (claim_run_dir)
+LOCK_FILE = "run.lock"  # in each run folder, under an flock while a process writes the folder; holds its pid
 DEFAULT_DATASET = ("hopper", "ER5", 50_000)  # with no --dataset: docs/lab.md Part 1's, built once under data/
+DATASET_KEYS = {"observations": (np.float32, 2), "actions": (np.float32, 2), "rewards": (np.float32, 1),
+                "next_observations": (np.float32, 2), "terminals": (np.bool_, 1), "timeouts": (np.bool_, 1),
+                "is_expert": (np.bool_, 1)}  # (dtype, dims), N rows each: docs/datasets.md
 
 
 def default_dataset():
-    """No --dataset: data/hopper-ER5-50k.npz, built once from the bundled experts by make_contaminated.py
-    (which has to sit beside this file), then reused."""
+    """No --dataset: data/hopper-ER5-50k.npz, built once by make_contaminated.py (beside this file), then reused."""
     (task, setting, size), tool = DEFAULT_DATASET, os.path.join(os.path.dirname(__file__), "make_contaminated.py")
     path = f"data/{task}-{setting}-{size // 1000}k.npz"
-    if not os.path.isfile(path) and not os.path.isfile(tool):
+    built = os.path.isfile(path)
+    if not built and not os.path.isfile(tool):
         raise UsageError("pass --dataset PATH (a contaminated-v1 .npz, docs/datasets.md): without it this script "
                          "builds one with make_contaminated.py, which is not beside it")
-    print("no --dataset: " + (f"using {path}, built before" if os.path.isfile(path) else f"building {path} ({task} "
-          f"{setting}, {size} transitions from the bundled experts) once; later runs reuse it"), flush=True)
-    if not os.path.isfile(path):
-        build = subprocess.run([sys.executable, tool, "--paper", task, setting, "--local", "--size", str(size),
-                                "--out", path], capture_output=True, text=True)
-        if build.returncode != 0:
-            raise UsageError(f"building {path} failed ({(build.stderr.strip() or '?').splitlines()[-1]})")
+    print(f"no --dataset: using {path}, built before" if built else f"no --dataset: building {path} ({task} {setting}, "
+          f"{size} transitions from the bundled experts) once; later runs reuse it", flush=True)
+    cmd = [sys.executable, tool, "--paper", task, setting, "--local", "--size", str(size), "--out", path]
+    if not built and (build := subprocess.run(cmd, capture_output=True, text=True)).returncode != 0:
+        raise UsageError(f"building {path} failed ({(build.stderr.strip() or '?').splitlines()[-1]})")
     return path
 
 
 def load_dataset(path):
-    """A contaminated-v1 .npz (docs/datasets.md) as (arrays, metadata); make_contaminated.py writes valid
-    files, and these checks turn any other file into one line saying what is wrong."""
-    if not os.path.isfile(path):
-        raise UsageError(f"--dataset '{path}' is a folder; pass the .npz file itself" if os.path.isdir(path) else
-                         f"dataset file '{path}' not found; build one with make_contaminated.py (README)")
+    """A contaminated-v1 .npz (docs/datasets.md) as (arrays, metadata). make_contaminated.py writes valid files;
+    any other file (or none) ends in one line saying what is wrong with it."""
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
-        meta = json.loads(str(data.pop("metadata")[()])) if "metadata" in data else None
-    except Exception as e:  # zip, pickle, format or JSON errors all mean: not a readable dataset
-        raise UsageError(f"cannot read '{path}' as an .npz with a JSON 'metadata' string ({type(e).__name__}: "
-                         f"{e}); rebuild it with make_contaminated.py")
-    if missing := [k for k in DATASET_KEYS if k not in data] + ([] if meta is not None else ["metadata"]):
-        raise UsageError(f"'{path}' lacks the keys {missing}; see docs/datasets.md for the format")
-    obs = data["observations"]
-    n = len(obs) if obs.ndim else 0
-    for key, dtype in DATASET_KEYS.items():
-        arr, ndim = data[key], 2 if key in ("observations", "actions", "next_observations") else 1
-        fault = (f"dtype {arr.dtype}, expected {np.dtype(dtype)}" if arr.dtype != dtype else
-                 f"shape {arr.shape}, expected {ndim} dims and the {n} rows of observations {obs.shape}"
-                 if arr.ndim != ndim or len(arr) != n or (key == "next_observations" and arr.shape != obs.shape) else
-                 "NaN or inf values" if dtype == np.float32 and not np.isfinite(arr).all() else None)
-        if fault:
-            raise UsageError(f"'{key}' in '{path}' has {fault}; fix or rebuild the dataset (docs/datasets.md)")
-    if n == 0 or not (isinstance(meta, dict) and meta.get("format") == "contaminated-v1" and
-                             all(k in meta for k in ("env_id", "ref_min_score", "ref_max_score"))):
-        raise UsageError(f"'{path}' holds no transitions" if n == 0 else f"'{path}' has metadata "
-                         f"{str(meta)[:60]!r}, expected format 'contaminated-v1' with env_id, ref_min_score "
-                         f"and ref_max_score; see docs/datasets.md")
+        meta, n = json.loads(str(data.pop("metadata")[()])), len(data["observations"])
+        if not (isinstance(meta, dict) and meta.get("format") == "contaminated-v1" and n > 0 and
+                {"env_id", "ref_min_score", "ref_max_score"} <= set(meta)):
+            raise ValueError(f"{n} rows, metadata {str(meta)[:60]!r}")
+        for key, (dtype, ndim) in DATASET_KEYS.items():
+            arr, finite = data[key], np.isfinite(data[key]).all()
+            if arr.dtype != dtype or arr.ndim != ndim or len(arr) != n or not finite:
+                raise ValueError(f"'{key}' is {arr.dtype} of shape {arr.shape}{'' if finite else ' with NaN or inf'}; "
+                                 f"expected finite {np.dtype(dtype)}, {ndim} dims, {n} rows")
+    except Exception as e:  # a missing file or key, not a zip, no JSON, wrong arrays: not a dataset of this format
+        raise UsageError(f"cannot read '{path}' as a contaminated-v1 dataset with transitions, env_id and reference "
+                         f"scores ({type(e).__name__}: {e}); build one with make_contaminated.py (docs/datasets.md)")
     return data, meta
 
 
-def make_env(env_id):
+def make_env(data, meta):
+    """The dataset's env (its metadata's env_id) and its action bound h, checked against the data."""
     import gymnasium as gym
     try:
-        if env_id.startswith("AdroitHand"):
+        if meta["env_id"].startswith("AdroitHand"):
             import gymnasium_robotics  # noqa: F401  (registers the Adroit envs; requirements-extra.txt)
-        return gym.make(env_id)
+        env = gym.make(meta["env_id"])
     except Exception as e:
-        raise UsageError(f"cannot make env '{env_id}' ({type(e).__name__}: {e}); pass a gymnasium id such as "
-                         f"Walker2d-v5 with --env-id")
-
-
-def eval_env(args, data, meta):
-    """The evaluation env, its id and max_action, and the reference scores of the env evaluated (the
-    dataset's metadata in the dataset's env, D4RL's table in another) with their source."""
-    env_id = args.env_id or meta["env_id"]
-    if env_id != meta["env_id"] and not args.allow_env_mismatch:
-        raise UsageError(f"the dataset was recorded in {meta['env_id']} but --env-id is {env_id}; drop --env-id "
-                         f"to evaluate in the dataset's env, or add --allow-env-mismatch")
-    env = make_env(env_id)
-    high, amax, dims = env.action_space.high, np.abs(data["actions"]).max(), (data["observations"].shape[1:],
-                                                                             data["actions"].shape[1:])
-    if dims != (env.observation_space.shape, env.action_space.shape):
-        raise UsageError(f"dataset observations and actions have dim {dims} but {env_id} has "
-                         f"{(env.observation_space.shape, env.action_space.shape)}; pass the matching --env-id")
-    if not (np.allclose(env.action_space.low, -high) and np.allclose(high, high[0])):
-        raise UsageError(f"{env_id}'s action box is not [-h, h] with one h for every dimension, which this "
-                         f"script assumes (max_action * tanh); rescale the env's actions")
-    if amax > high.max() + 1e-4:
-        raise UsageError(f"dataset actions reach {amax:.3f}, outside the action bound {high.max()} of {env_id}; "
+        raise UsageError(f"cannot make the dataset's env '{meta['env_id']}' ({type(e).__name__}: {e}); install the "
+                         f"package that registers it (requirements-extra.txt for Adroit)")
+    space, high, reach = env.action_space, env.action_space.high, np.abs(data["actions"]).max()
+    dims = [data[k].shape[1:] for k in ("observations", "next_observations", "actions")]
+    if dims != [env.observation_space.shape] * 2 + [space.shape] or not np.allclose([-space.low, high], high[0]):
+        raise UsageError(f"the dataset's observation, next-observation and action dims {dims} do not fit "
+                         f"{meta['env_id']}'s {env.observation_space} and {space} (this script needs one box [-h, h])")
+    if reach > high[0] + 1e-4:
+        raise UsageError(f"dataset actions reach {reach:.3f}, outside the action bound {high[0]} of {meta['env_id']}; "
                          f"clip them with np.clip")
-    ref, source = D4RL_REF_SCORES.get(task_of(env_id), (math.nan, math.nan)), f"D4RL's table for {env_id}"
-    if env_id == meta["env_id"]:
-        ref, source = (meta["ref_min_score"], meta["ref_max_score"]), "the dataset's metadata"
-    return env, env_id, float(high[0]), ref, source if not math.isnan(ref[0]) else f"nowhere (none for {env_id})"
+    return env, float(high[0])
 
 
 def machine(device):
@@ -557,53 +515,59 @@ def machine(device):
 
 
 def open_run(args, script):
-    """Resolve the flags (--resume: the run's own, from its checkpoint), read the dataset, make the env, and
-    create or reopen the run folder, locked, with config.json: the flags, the algorithm, the dataset's
-    metadata and the machine. Nothing is written before every check has passed."""
+    """Resolve the flags (--resume: the run's own, from its checkpoint), read the dataset, make the env and create
+    or reopen the run folder, locked; a new run's config.json records the flags, the algorithm, the env, the
+    dataset's metadata and the machine. Nothing is written before every check has passed."""
     device = torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and
                                                              torch.cuda.is_available()) else "cpu")
-    run, ckpt = argparse.Namespace(script=script, device=device, dir=args.resume, lock=None), None
+    run, given = argparse.Namespace(script=script, device=device, dir=args.resume, ckpt=None), args
     if args.resume:
         claim_run_dir(run, new=False)
-        ckpt = read_checkpoint(run)
-        longer = {} if args.total_updates is None else {"total_updates": args.total_updates}
-        args = argparse.Namespace(**{**{k: ckpt["config"][k] for k in vars(args)}, "resume": run.dir,
-                                     "device": args.device, **longer})
-        if ckpt["step"] > args.total_updates:
-            raise UsageError(f"'{run.dir}/checkpoint.pt' is at update {ckpt['step']}, past --total-updates "
-                             f"{args.total_updates}; pass --total-updates {ckpt['step']} or more")
+        path, again = os.path.join(run.dir, "checkpoint.pt"), "start it again in place with its first command and --overwrite"
+        if not os.path.isfile(path):
+            raise UsageError(f"'{run.dir}' has no checkpoint.pt (it stopped before its first save); {again}")
+        try:
+            run.ckpt = torch.load(path, weights_only=True, map_location=device)
+            run.ckpt.update(step=int(run.ckpt["step"]), rng_cpu=run.ckpt["rng_cpu"].cpu())  # map_location moved it
+            args = argparse.Namespace(**{k: run.ckpt["config"][k] for k in vars(given)})
+        except Exception as e:
+            raise UsageError(f"cannot load '{path}' ({type(e).__name__}: {e}); it is damaged or from another version: "
+                             f"{again}")
+        args.resume, args.device = run.dir, given.device
+        args.total_updates = args.total_updates if given.total_updates is None else given.total_updates  # extends
+        if run.ckpt["step"] > args.total_updates:
+            raise UsageError(f"'{path}' is at update {run.ckpt['step']}, past --total-updates {args.total_updates}; "
+                             f"pass --total-updates {run.ckpt['step']} or more")
     args.total_updates = 1_000_000 if args.total_updates is None else args.total_updates
     check_flags(args)
     torch.set_num_threads(args.threads)
     args.dataset = args.dataset or default_dataset()
-    data, meta = load_dataset(args.dataset)
-    then = ckpt["config"]["dataset_metadata"] if ckpt else meta
+    run.data, meta = load_dataset(args.dataset)
+    then = run.ckpt["config"]["dataset_metadata"] if run.ckpt else meta
     if any(then.get(k) != meta.get(k) for k in ("counts", "average_reward")):
         raise UsageError(f"'{args.dataset}' is not the dataset this run started with (average reward "
-                         f"{meta.get('average_reward')}, the run's {then.get('average_reward')}); rebuild the "
-                         f"run's dataset (docs/datasets.md) or start a new run")
-    resolve_preset(args, args.env_id or meta["env_id"])
-    run.env, env_id, run.max_action, run.ref, ref_source = eval_env(args, data, meta)
-    if not ckpt:
-        args.env_id = env_id
+                         f"{meta.get('average_reward')}, the run's {then.get('average_reward')}); rebuild the run's "
+                         f"dataset (docs/datasets.md) or start a new run")
+    resolve_preset(args, meta["env_id"])
+    run.env, run.max_action = make_env(run.data, meta)
+    run.ref = (meta["ref_min_score"], meta["ref_max_score"])  # D4RL's, from make_contaminated.py
+    if not run.ckpt:
         args.run_name = args.run_name or f"{meta.get('setting', 'dataset')}__{script}__{args.seed}__{int(time.time())}"
         run.dir = os.path.join(args.runs_dir, args.run_name)
         claim_run_dir(run, new=True, overwrite=args.overwrite)
-    config = ckpt["config"] if ckpt else {"algo": algo_name(args), "dataset_metadata": meta, "machine": machine(device)}
-    run.config = {**config, **vars(args)}
-    if not ckpt:
-        atomic_write(os.path.join(run.dir, "config.json"), lambda p: write_text(p, json.dumps(run.config, indent=2)))
-    print(f"{algo_name(args)} on {meta.get('setting', args.dataset)} ({len(data['rewards'])} transitions, env "
-          f"{env_id}, device {device}) -> {run.dir}; normalized scores use reference scores from {ref_source}")
-    run.args, run.data, run.ckpt = args, data, ckpt
+    run.args, run.config = args, {**(run.ckpt["config"] if run.ckpt else {"algo": algo_name(args), "env_id": meta[
+        "env_id"], "dataset_metadata": meta, "machine": machine(device)}), **vars(args)}
+    if not run.ckpt:  # a resumed run's is written again once its checkpoint has loaded
+        write_config(run)
+    print(f"{algo_name(args)} on {meta.get('setting', args.dataset)} ({len(run.data['rewards'])} transitions, env "
+          f"{meta['env_id']}, device {device}) -> {run.dir}")
     return run
 
 
 def claim_run_dir(run, new, overwrite=False):
-    """Create (new) or reopen the run folder and lock it: run.lock, holding the pid, under an exclusive flock
-    that the system frees when the process ends, however it ends. Refused: a folder with no config.json (no
-    run folder), a folder another live process holds, and an existing run folder for a new run unless
-    --overwrite, which empties it."""
+    """Create (new) or reopen the run folder and hold an exclusive flock on its run.lock, which the system frees
+    when the process ends, however it ends. Refused: a folder that is no run folder (no config.json), one that
+    another live process holds, and an existing run folder for a new run unless --overwrite (which empties it)."""
     exists = os.path.exists(run.dir)
     if (exists or not new) and not os.path.isfile(os.path.join(run.dir, "config.json")):
         raise UsageError(f"'{run.dir}' {'exists and ' if exists else ''}is not a run folder (no config.json), so "
@@ -635,63 +599,66 @@ def claim_run_dir(run, new, overwrite=False):
         shutil.rmtree(path) if os.path.isdir(path) and not os.path.islink(path) else os.remove(path)
 
 
-def read_checkpoint(run):
-    """checkpoint.pt for --resume, checked: the run's state and its config, with the flags it runs with."""
-    path, again = os.path.join(run.dir, "checkpoint.pt"), "start it again in place: its first command with --overwrite"
-    if not os.path.isfile(path):
-        raise UsageError(f"'{run.dir}' has no checkpoint.pt (it stopped before its first save); {again}")
-    try:
-        ckpt = torch.load(path, weights_only=True, map_location=run.device)
-        if "config" not in ckpt:  # a checkpoint from before the flags were saved in it: config.json holds them
-            with open(os.path.join(run.dir, "config.json")) as f:
-                ckpt["config"] = f.read()
-        ckpt.update(step=int(ckpt["step"]), rows=json.loads(ckpt["rows"]), q_history=json.loads(ckpt["q_history"]),
-                    config=json.loads(ckpt["config"]), stats=dict(ckpt["stats"]),
-                    rng_cpu=ckpt["rng_cpu"].cpu())  # map_location moved it
-        if missing := set(vars(parse_args([]))) - set(ckpt["config"]):
-            raise ValueError(f"its config lacks the flags {sorted(missing)}")
-    except Exception as e:
-        raise UsageError(f"cannot load '{path}' ({type(e).__name__}: {e}); it is damaged or from another version: {again}")
-    return ckpt
-
-
-def load_checkpoint(run, nets, opts, tensors=None):
-    """The training state: step 0 and empty logs for a new run; for --resume the checkpoint's nets, optimisers,
-    named tensors, RNG and logs, from which config.json and progress.csv are then written again."""
+def load_checkpoint(run, modules):
+    """The training state: step 0 and empty logs for a new run; for --resume the checkpoint's logs, its modules'
+    weights (networks, optimisers, tensors) and the RNG, then config.json and progress.csv are written again."""
     if not run.ckpt:
+        run.clock = (0, time.time())  # for the updates per second
         return {"step": 0, "rows": [], "q_history": {"step": [], "expert": [], "nonexpert": []}, "stats": {}}
     try:
-        for key, module in [*nets.items(), *(("opt_" + k, o) for k, o in opts.items())]:
-            module.load_state_dict(run.ckpt[key])
-        with torch.no_grad():
-            for key, tensor in (tensors or {}).items():
-                tensor.copy_(run.ckpt[key])
+        for key, m in modules.items():
+            m.load_state_dict(run.ckpt[key]) if hasattr(m, "load_state_dict") else m.data.copy_(run.ckpt[key])
         torch.set_rng_state(run.ckpt["rng_cpu"])
         if run.device.type == "cuda" and "rng_cuda" in run.ckpt:
             torch.cuda.set_rng_state(run.ckpt["rng_cuda"].cpu())
+        state = {k: run.ckpt[k] for k in ("step", "rows", "q_history", "stats")}
+        atomic_write(os.path.join(run.dir, "progress.csv"), lambda p: write_csv(p, state["rows"]))
     except Exception as e:
         raise UsageError(f"cannot load '{run.dir}/checkpoint.pt' ({type(e).__name__}: {e}); it is damaged")
-    state = {k: run.ckpt[k] for k in ("step", "rows", "q_history", "stats")}
-    atomic_write(os.path.join(run.dir, "config.json"), lambda p: write_text(p, json.dumps(run.config, indent=2)))
-    atomic_write(os.path.join(run.dir, "progress.csv"), lambda p: write_csv(p, state["rows"]))
+    write_config(run)
     print(f"resumed {run.dir} at update {state['step']}")
+    run.clock = (state["step"], time.time())
     return state
 
 
-def save_checkpoint(run, step, nets, opts, state, tensors=None):
-    ckpt = {"step": step, "rows": json.dumps(state["rows"]), "q_history": json.dumps(state["q_history"]),
-            "config": json.dumps(run.config), "stats": state["stats"], "rng_cpu": torch.get_rng_state(),
-            **{key: t.detach().clone() for key, t in (tensors or {}).items()},
-            **{key: m.state_dict() for key, m in nets.items()}, **{"opt_" + k: o.state_dict() for k, o in opts.items()}}
+def save_checkpoint(run, step, modules, state):
+    ckpt = {**state, "step": step, "config": run.config, "rng_cpu": torch.get_rng_state(),
+            **{k: m.state_dict() if hasattr(m, "state_dict") else m.detach().clone() for k, m in modules.items()}}
     if run.device.type == "cuda":
         ckpt["rng_cuda"] = torch.cuda.get_rng_state()
     atomic_write(os.path.join(run.dir, "checkpoint.pt"), lambda p: torch.save(ckpt, p))
 
 
+def log_evaluation(run, state, it, returns, diag, qs):
+    """Append one row to progress.csv (CSV_FIELDS; docs/formats.md): the evaluation, the means of the update
+    metrics since the last row (maxima for *_max) and diag/; keep the held-out Q values (Fig. 6)."""
+    (ref_min, ref_max), stats, ret = run.ref, state["stats"], float(np.mean(returns))
+    row = {"step": it, "eval/return": ret, "eval/return_std": float(np.std(returns)),
+           "eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min), **diag,
+           **{k: float(v) / (1 if k.endswith("_max") else stats["n/" + k]) for k, v in stats.items() if k[:2] != "n/"},
+           "eval/episode_returns": " ".join(f"{r:.1f}" for r in returns)}  # episode i: env seed seed+100+i
+    stats.clear()
+    state["rows"].append(row)
+    atomic_write(os.path.join(run.dir, "progress.csv"), lambda p: write_csv(p, state["rows"]))
+    for k, v in (("step", it), *((k, qs.get(k, np.zeros(0, np.float32)).tolist()) for k in ("expert", "nonexpert"))):
+        state["q_history"][k].append(v)
+    (last, then), now = run.clock, time.time()
+    run.sps, run.clock = (it - last) / max(now - then, 1e-9), (it, now)
+    return row
+
+
+def accumulate(stats, metrics):
+    """Add one update's metrics to the running sums in `stats` (maximum for *_max), on the device."""
+    for key, value in metrics.items():
+        old = stats.get(key)
+        stats[key] = value.clone() if old is None else torch.maximum(old, value) if key.endswith("_max") else old + value
+        stats["n/" + key] = stats.get("n/" + key, 0) + 1
+
+
 def save_policy(run, actor, obs_mean, obs_std, state):
     """policy.pt (docs/formats.md): all it takes to act, loadable with weights_only=True; q_values.npz: the
-    held-out Q values of every evaluation (Fig. 6)."""
-    policy = {"format": "policy-v1", "algo": run.config["algo"], "env_id": run.args.env_id,
+    held-out Q values of every evaluation (Fig. 6). Then the run folder is released."""
+    policy = {"format": "policy-v1", "algo": run.config["algo"], "env_id": run.config["env_id"],
               "obs_dim": actor.net[0].in_features, "act_dim": actor.net[-1].out_features // POLICY_HEADS,
               "max_action": float(actor.max_action), "hidden": [256, 256], "output": POLICY_OUTPUT,
               "obs_mean": obs_mean.cpu().clone(), "obs_std": obs_std.cpu().clone(),
@@ -700,12 +667,14 @@ def save_policy(run, actor, obs_mean, obs_std, state):
     q = {f"q_{k}": np.array(state["q_history"][k], dtype=np.float32) for k in ("expert", "nonexpert")}
     atomic_write(os.path.join(run.dir, "q_values.npz"),
                  lambda p: np.savez_compressed(p, step=np.array(state["q_history"]["step"]), **q))
+    run.lock.close()
+    print(f"done: {run.dir}/policy.pt, progress.csv")
 
 
 def atomic_write(path, write):
-    """Write via a temporary file in the same folder (with the same extension), then rename: never a
+    """write(tmp), tmp a temporary name in the same folder with the same extension, then rename it: never a
     half-written file."""
-    tmp = "{}.{}.tmp{}".format(*os.path.splitext(path)[:1], os.getpid(), os.path.splitext(path)[1])
+    tmp = "{}.{}.tmp{}".format(os.path.splitext(path)[0], os.getpid(), os.path.splitext(path)[1])
     try:
         write(tmp)
         os.replace(tmp, path)
@@ -714,9 +683,8 @@ def atomic_write(path, write):
             os.remove(tmp)
 
 
-def write_text(path, text):
-    with open(path, "w") as f:
-        f.write(text)
+def write_config(run):
+    atomic_write(os.path.join(run.dir, "config.json"), lambda p: Path(p).write_text(json.dumps(run.config, indent=2)))
 
 
 def write_csv(path, rows):
@@ -726,70 +694,13 @@ def write_csv(path, rows):
         writer.writerows(rows)
 
 
-def accumulate(stats, metrics):
-    """Add one update's metrics to the running sums in `stats` (maximum for *_max), on the device."""
-    for key, value in metrics.items():
-        value = value.detach()
-        if key not in stats:
-            stats[key] = value.clone()
-        else:
-            stats[key] = torch.maximum(stats[key], value) if key.endswith("_max") else stats[key] + value
-        stats["n/" + key] = stats.get("n/" + key, 0) + 1
-
-
-class Logger:
-    """progress.csv (CSV_FIELDS; docs/formats.md), the updates per second, optional TensorBoard and wandb."""
-
-    def __init__(self, run, start):
-        self.run, self.t_last, self.it_last, self.writer = run, time.time(), start, None
-        try:
-            if run.args.tensorboard:
-                from torch.utils.tensorboard import SummaryWriter
-                self.writer = SummaryWriter(run.dir)
-            if run.args.track:
-                import wandb
-                wandb.init(project=run.args.wandb_project, name=run.args.run_name, config=run.config, resume="allow")
-        except ImportError as e:
-            raise UsageError(f"--tensorboard and --track need `pip install tensorboard wandb` ({e})")
-
-    def evaluation(self, state, it, returns, diag, qs):
-        """Append one row: the evaluation, the means of the update metrics since the last row, diag/."""
-        (ref_min, ref_max), stats, ret = self.run.ref, state["stats"], float(np.mean(returns))
-        row = {"step": it, "eval/return": ret, "eval/return_std": float(np.std(returns)),
-               "eval/normalized_score": 100 * (ret - ref_min) / (ref_max - ref_min), **diag,
-               **{k: float(v) / (1 if k.endswith("_max") else stats["n/" + k])
-                  for k, v in stats.items() if not k.startswith("n/")},
-               "eval/episode_returns": " ".join(f"{r:.1f}" for r in returns)}  # episode i: env seed seed+100+i
-        stats.clear()
-        state["rows"].append(row)
-        atomic_write(os.path.join(self.run.dir, "progress.csv"), lambda p: write_csv(p, state["rows"]))
-        state["q_history"]["step"].append(it)
-        for k in ("expert", "nonexpert"):
-            state["q_history"][k].append(qs.get(k, np.zeros(0, np.float32)).tolist())
-        now = time.time()
-        self.sps, self.t_last, self.it_last = (it - self.it_last) / max(now - self.t_last, 1e-9), now, it
-        numbers = {**{k: v for k, v in row.items() if not isinstance(v, str)}, "charts/SPS": self.sps}
-        for k, v in numbers.items() if self.writer else ():
-            self.writer.add_scalar(k, v, it)
-        if self.run.args.track:
-            __import__("wandb").log(numbers, step=it)
-        return row
-
-    def close(self):
-        if self.writer:
-            self.writer.close()
-        self.run.lock and self.run.lock.close()
-        print(f"done: {self.run.dir}/policy.pt, progress.csv")
-
-
 class StopOnSignal:
     """Within `with StopOnSignal() as stop:`, Ctrl-C (SIGINT) or SIGTERM sets stop.requested: the loop finishes
     the update, saves a checkpoint and exits 130; a second signal stops at once (the last checkpoint stays)."""
 
-    def __enter__(self):
-        self.requested, self.saved = False, {}
-        if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
-            self.saved = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+    def __enter__(self):  # (signals reach the main thread only)
+        self.requested, main = False, threading.current_thread() is threading.main_thread()
+        self.saved = {s: signal.signal(s, self.handle) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
         return self
 
     def __exit__(self, *exc):
@@ -804,7 +715,7 @@ class StopOnSignal:
               f"(again to stop at once)", file=sys.stderr, flush=True)
 
     def exit(self, run, it):
-        run.lock and run.lock.close()
+        run.lock.close()
         print(f"interrupted at update {it}; checkpoint saved; continue with: python {run.script}.py --resume "
               f"{shlex.quote(run.dir)}", flush=True)
         return 130
@@ -819,9 +730,6 @@ def cli():
     except KeyboardInterrupt:
         print("stopped at once; the run folder keeps its last checkpoint (continue with --resume)", file=sys.stderr)
         sys.exit(130)
-    except BrokenPipeError:  # stdout was closed (piped into head, say): the run's files are written already
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        sys.exit(1)
 # ---- end shared -------------------------------------------------------------------------------
 
 

@@ -21,6 +21,7 @@ import dataclasses
 import json
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -105,8 +106,8 @@ def load_run(run, checkpoint):
     obs = torch.as_tensor(train["observations"])
     mean, std = ((obs.mean(0), obs.std(0, correction=0) + 1e-3) if cfg.get("normalize_states", True)
                  else (torch.zeros(obs.shape[1]), torch.ones(obs.shape[1])))  # as td3bc_pp.py's main
-    env = T.make_env(cfg.get("env_id") or meta["env_id"])
-    actor = T.Actor(obs.shape[1], train["actions"].shape[1], float(env.action_space.high[0]))
+    env, max_action = T.make_env(data, meta)
+    actor = T.Actor(obs.shape[1], train["actions"].shape[1], max_action)
     critic = T.Critic(obs.shape[1], train["actions"].shape[1])
     path = checkpoint or os.path.join(run, "checkpoint.pt")
     try:
@@ -214,7 +215,7 @@ def main(argv=None):
               f"{np.mean([v['policy'] for v in q]):.1f}, of the expert's {np.mean([v['expert'] for v in q]):.1f} "
               f"(means); the expert's action ranked higher in {sum(v['expert'] > v['policy'] for v in q)} of {len(q)}")
     if args.json:
-        T.atomic_write(args.json, lambda tmp: T.write_text(tmp, json.dumps(res, indent=1) + "\n"))
+        T.atomic_write(args.json, lambda tmp: Path(tmp).write_text(json.dumps(res, indent=1) + "\n"))
     return 0
 
 

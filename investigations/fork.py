@@ -26,6 +26,7 @@ import os
 import shlex
 import shutil
 import sys
+from pathlib import Path
 
 import torch
 
@@ -102,12 +103,10 @@ def new_fork(run, checkpoint, sets, out, total_updates=None):
     tmp = f"{os.path.normpath(out)}.{os.getpid()}.tmp"
     try:
         os.makedirs(tmp)
-        if "config" in ckpt:  # the trainers resume with the flags in the checkpoint: the fork's go there too
-            torch.save(dict(ckpt, config=json.dumps(cfg)), os.path.join(tmp, "checkpoint.pt"))
-        else:
-            shutil.copyfile(checkpoint, os.path.join(tmp, "checkpoint.pt"))
+        # the trainers resume with the flags in the checkpoint: the fork's go there
+        torch.save(dict(ckpt, config=cfg), os.path.join(tmp, "checkpoint.pt"))
         for name, content in (("config.json", cfg), ("fork.json", info)):
-            T.write_text(os.path.join(tmp, name), json.dumps(content, indent=2) + "\n")
+            Path(tmp, name).write_text(json.dumps(content, indent=2) + "\n")
         os.rename(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -196,7 +195,7 @@ def main(argv=None):
         md = compare(args.run, args.forks)
         print(md)
         if args.md:
-            T.atomic_write(args.md, lambda tmp: T.write_text(tmp, md))
+            T.atomic_write(args.md, lambda tmp: Path(tmp).write_text(md))
     return 0
 
 

@@ -479,6 +479,9 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
     nan_obs = data["observations"].copy()
     nan_obs[5, 2] = np.nan
     np.savez(tmp_path / "nan.npz", **{**data, "observations": nan_obs})
+    for name, env_id in (("walker", "Walker2d-v5"), ("ant", "Ant-v5")):  # hopper data whose metadata names another env
+        meta = dict(json.loads(str(data["metadata"])), env_id=env_id)
+        np.savez(tmp_path / f"{name}.npz", **{**data, "metadata": np.array(json.dumps(meta))})
     damaged = tmp_path / "damaged"  # a run folder whose checkpoint is not a checkpoint
     damaged.mkdir()
     saved = vars(bear_pp.parse_args(["--dataset", "good.npz", "--run-name", "damaged"]))
@@ -487,18 +490,17 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
     cases = {"missing file": ["--dataset", "nope.npz"],
              "missing key": ["--dataset", "nokey.npz"],
              "NaN": ["--dataset", "nan.npz"],
-             "dims vs env": ["--dataset", "good.npz", "--env-id", "Walker2d-v5", "--allow-env-mismatch"],
-             "env vs dataset": ["--dataset", "good.npz", "--env-id", "Walker2d-v5"],
+             "dims vs env": ["--dataset", "walker.npz"],
              "sigma": ["--dataset", "good.npz", "--mmd-sigma", "0"],
              "epsilon": ["--dataset", "good.npz", "--epsilon", "nan"],
              "mix": ["--dataset", "good.npz", "--target-mix", "1.5"],
              "batch": ["--dataset", "good.npz", "--batch-size", "0"],
-             "preset": ["--dataset", "good.npz", "--env-id", "Ant-v5", "--preset", "paper"],
+             "preset": ["--dataset", "ant.npz", "--preset", "paper"],
              "resume": ["--resume", "not-a-run"],
              "damaged checkpoint": ["--resume", "damaged"]}
     procs = {name: start([*argv, "--runs-dir", "runs"], tmp_path) for name, argv in cases.items()}
-    expected_words = {"missing file": "not found", "missing key": "terminals", "NaN": "NaN",
-                      "dims vs env": "dim", "env vs dataset": "--allow-env-mismatch", "sigma": "--mmd-sigma", "epsilon": "--epsilon",
+    expected_words = {"missing file": "No such file", "missing key": "terminals", "NaN": "NaN",
+                      "dims vs env": "dims", "sigma": "--mmd-sigma", "epsilon": "--epsilon",
                       "mix": "--target-mix", "batch": "--batch-size", "preset": "preset", "resume": "run folder",
                       "damaged checkpoint": "cannot load"}
     for name, proc in procs.items():
@@ -538,8 +540,7 @@ def test_closed_form_gp_gives_same_losses_over_100_updates(float64):
 
 def test_gp_closed_form_is_the_default_and_resume_takes_the_checkpoints_flags(tmp_path, monkeypatch):
     """A new run uses the closed form (--gp-closed-form, still accepted; --no-gp-closed-form: double backward);
-    --resume takes the flags in checkpoint.pt (config.json is a record), or for a checkpoint from before the
-    flags were saved in it those of config.json, which then has to hold every flag."""
+    --resume takes the flags in checkpoint.pt (config.json is a record), and refuses a checkpoint that lacks one."""
     assert bear_pp.parse_args([]).gp_closed_form is True and bear_pp.parse_args(["--gp-closed-form"]).gp_closed_form
     assert bear_pp.parse_args(["--no-gp-closed-form"]).gp_closed_form is False
     write_dataset(str(tmp_path / "d.npz"), n=400)
@@ -553,13 +554,10 @@ def test_gp_closed_form_is_the_default_and_resume_takes_the_checkpoints_flags(tm
     path.write_text(json.dumps(dict(config, gp_closed_form=False)))  # an edited record changes nothing
     monkeypatch.chdir(tmp_path)  # the run's config.json names its dataset relative to where it started
     good = torch.load(ckpt_path, weights_only=True)
-    for saved in (False, True, "old checkpoint"):
-        if saved == "old checkpoint":
-            torch.save({k: v for k, v in good.items() if k != "config"}, ckpt_path)
-        else:
-            torch.save(dict(good, config=json.dumps(dict(config, gp_closed_form=saved))), ckpt_path)
+    for saved in (False, True):
+        torch.save(dict(good, config=dict(good["config"], gp_closed_form=saved)), ckpt_path)
         run = bear_pp.open_run(bear_pp.parse_args(["--resume", str(path.parent)]), "bear_pp")
         assert run.args.gp_closed_form is (saved is True), saved
-    path.write_text(json.dumps({k: v for k, v in config.items() if k != "init"}))
-    with pytest.raises(bear_pp.UsageError, match=r"lacks the flags \['init'\]"):
+    torch.save(dict(good, config={k: v for k, v in good["config"].items() if k != "init"}), ckpt_path)
+    with pytest.raises(bear_pp.UsageError, match=r"KeyError: 'init'"):
         bear_pp.open_run(bear_pp.parse_args(["--resume", str(path.parent)]), "bear_pp")

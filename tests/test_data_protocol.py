@@ -115,7 +115,8 @@ def watched_run(module, dataset, name, extra=()):
         mp.setattr(module, "update", watch_update)
         mp.setattr(module, "split_data", watch_split)
         mp.setattr(module, "diagnostics", watch_diagnostics)
-        mp.setattr(module, "make_env", lambda env_id: SeedRecorder(make_env(env_id), seen["resets"]))
+        mp.setattr(module, "make_env", lambda data, meta: (lambda env, high: (SeedRecorder(env, seen["resets"]), high))(
+            *make_env(data, meta)))
         runs = str(dataset["tmp"] / "runs")
         assert module.main(["--dataset", dataset["path"], "--runs-dir", runs, "--run-name", name, *FLAGS,
                             *OWN_FLAGS[module], *extra]) == 0
@@ -340,9 +341,6 @@ def test_normalised_score_uses_the_datasets_reference_scores(module, runs):
 
 
 def test_d4rl_reference_scores_agree_with_d4rl():
-    """Pins the three copies of D4RL's reference scores to D4RL's, so scores compare with the paper's.
-
-    The three copies of D4RL's reference scores (make_contaminated.py writes them into datasets; the
-    trainers score an --env-id other than the dataset's with theirs) are D4RL's."""
+    """Pins D4RL's reference scores, which make_contaminated.py writes into every dataset (the trainers score
+    with the dataset's), to D4RL's, so scores compare with the paper's."""
     assert {t: (task.ref_min, task.ref_max) for t, task in MC.TASKS.items()} == D4RL_REFS
-    assert T.D4RL_REF_SCORES == D4RL_REFS and B.D4RL_REF_SCORES == D4RL_REFS

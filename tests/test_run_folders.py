@@ -134,7 +134,7 @@ def test_damaged_checkpoint_is_refused_and_nothing_changes(module, finished, tmp
     damages = {"garbage": b"not a checkpoint",
                "no logs": torch_file(path, {k: v for k, v in good.items() if k != "rows"}),
                "no RNG state": torch_file(path, {k: v for k, v in good.items() if k != "rng_cpu"}),
-               "logs not JSON": torch_file(path, dict(good, rows="[{")),
+               "logs not rows": torch_file(path, dict(good, rows="[{")),
                "step not a number": torch_file(path, dict(good, step="ten"))}
     for name, content in damages.items():
         with open(path, "wb") as f:

@@ -334,22 +334,19 @@ def bad(tmp_path, dataset, *flags, match):
     (["--batch-size", "0"], "batch-size"), (["--tau", "2"], "tau"), (["--gp-lambda", "-1"], "gp-lambda"),
     (["--discount", "1"], "discount"), (["--top-percent", "0"], "top-percent"), (["--gp-every", "0"], "gp-every"),
     (["--alpha", "nan"], "alpha"), (["--eval-episodes", "0"], "eval-episodes"), (["--total-updates", "0"], "total-updates"),
-    (["--env-id", "NoSuchEnv-v9", "--allow-env-mismatch"], "cannot make env"),
-    (["--env-id", "Walker2d-v5"], "recorded in Hopper-v5 but --env-id is Walker2d-v5"),
-    (["--env-id", "Walker2d-v5", "--allow-env-mismatch"], "dim"),
 ])
 def test_bad_flags(tmp_path, dataset, flags, match):
     bad(tmp_path, dataset, *flags, match=match)
 
 
 def test_bad_files(tmp_path, dataset):
-    bad(tmp_path, str(tmp_path / "missing.npz"), match="not found")
+    bad(tmp_path, str(tmp_path / "missing.npz"), match="No such file")
     (tmp_path / "garbage.npz").write_bytes(b"not a zip file")
     bad(tmp_path, str(tmp_path / "garbage.npz"), match="cannot read")
     good = dict(np.load(dataset, allow_pickle=False))
     cases = {
-        "missing key": ({k: v for k, v in good.items() if k != "is_expert"}, "lacks the keys"),
-        "dtype": (dict(good, observations=good["observations"].astype(np.float64)), "dtype float64"),
+        "missing key": ({k: v for k, v in good.items() if k != "is_expert"}, "KeyError: 'is_expert'"),
+        "dtype": (dict(good, observations=good["observations"].astype(np.float64)), "is float64"),
         "shape": (dict(good, rewards=good["rewards"][:, None]), "shape"),
         "length": (dict(good, terminals=good["terminals"][:-1]), "shape"),
         "nan": (dict(good, rewards=np.where(np.arange(len(good["rewards"])) == 5, np.nan,
@@ -359,7 +356,11 @@ def test_bad_files(tmp_path, dataset):
         "metadata": (dict(good, metadata=np.array(json.dumps({"format": "other"}))), "format"),
         "metadata json": (dict(good, metadata=np.array("{not json")), "JSON"),
         # JSON that is no object (this once gave td3bc_pp.py a traceback while bear_pp.py said why)
-        "metadata list": (dict(good, metadata=np.array(json.dumps([1, 2]))), "expected format 'contaminated-v1'"),
+        "metadata list": (dict(good, metadata=np.array(json.dumps([1, 2]))), "metadata '\\[1, 2\\]'"),
+        "metadata env": (dict(good, metadata=np.array(json.dumps({**json.loads(str(good["metadata"])),
+                                                                 "env_id": "NoSuchEnv-v9"}))), "dataset's env"),
+        "metadata dims": (dict(good, metadata=np.array(json.dumps({**json.loads(str(good["metadata"])),
+                                                                  "env_id": "Walker2d-v5"}))), "dims"),
     }
     for name, (arrays, match) in cases.items():
         path = tmp_path / f"{name.replace(' ', '_')}.npz"
@@ -373,7 +374,7 @@ def test_existing_run_dir_and_missing_resume(tmp_path, dataset):
         T.main(["--dataset", dataset, "--runs-dir", str(tmp_path / "runs"), "--run-name", "x"])
     with pytest.raises(T.UsageError, match="not a run folder"):
         T.main(["--resume", str(tmp_path / "nothing")])
-    with pytest.raises(T.UsageError, match="is a folder; pass the .npz file itself"):
+    with pytest.raises(T.UsageError, match="Is a directory"):
         T.main(["--dataset", str(tmp_path / "runs"), "--runs-dir", str(tmp_path / "runs")])
 
 
@@ -426,9 +427,8 @@ def test_closed_form_gp_gives_same_losses_over_100_updates():
 
 def test_gp_closed_form_is_the_default_and_resume_takes_the_checkpoints_flags(dataset, tmp_path, monkeypatch):
     """update() takes the closed form in a new run (--gp-closed-form, still accepted) and double backward with
-    --no-gp-closed-form; --resume takes the flags the checkpoint holds (config.json is a record), a checkpoint
-    from before the flags were saved in it those of config.json, which must hold every flag (older runs:
-    benchmarks/migrate_configs.py completes them)."""
+    --no-gp-closed-form; --resume takes the flags the checkpoint holds (config.json is a record), and a
+    checkpoint that lacks one is refused."""
     assert T.parse_args(["--gp-closed-form"]).gp_closed_form and not T.parse_args(["--no-gp-closed-form"]).gp_closed_form
     used, real = [], T.gradient_penalty
     monkeypatch.setattr(T, "gradient_penalty", lambda *a: used.append(a[4]) or real(*a))
@@ -442,24 +442,17 @@ def test_gp_closed_form_is_the_default_and_resume_takes_the_checkpoints_flags(da
     recorded = json.load(open(path))
     with open(path, "w") as f:
         json.dump(dict(recorded, gp_closed_form=False), f)  # an edited record changes nothing
-    for saved in (False, True, "old checkpoint"):
+    for saved in (False, True):
         ckpt = torch.load(ckpt_path, weights_only=True)
-        config = json.loads(ckpt["config"])
-        if saved == "old checkpoint":
-            with open(path, "w") as f:
-                json.dump(dict(config, gp_closed_form=False), f)
-            ckpt.pop("config")
-        else:
-            ckpt["config"] = json.dumps(dict(config, gp_closed_form=saved))
+        ckpt["config"] = dict(ckpt["config"], gp_closed_form=saved)
         torch.save(ckpt, ckpt_path)
         used.clear()
-        assert T.main(["--resume", new, "--total-updates", str(config["total_updates"] + 5)]) == 0
+        assert T.main(["--resume", new, "--total-updates", str(ckpt["config"]["total_updates"] + 5)]) == 0
         assert used == [saved is True], saved
-    with open(path, "w") as f:
-        json.dump({k: v for k, v in recorded.items() if k != "gp_closed_form"}, f)
     ckpt = torch.load(ckpt_path, weights_only=True)
-    torch.save({k: v for k, v in ckpt.items() if k != "config"}, ckpt_path)
-    with pytest.raises(T.UsageError, match=r"lacks the flags \['gp_closed_form'\]"):
+    ckpt["config"].pop("gp_closed_form")
+    torch.save(ckpt, ckpt_path)
+    with pytest.raises(T.UsageError, match=r"KeyError: 'gp_closed_form'\); it is damaged or from another version"):
         T.main(["--resume", new, "--total-updates", "100"])
 
 
@@ -602,18 +595,15 @@ def test_run_folder_without_checkpoint_restarts_in_place_with_overwrite(dataset,
     assert (tmp_path / "plain").is_dir()
 
 
-def test_other_env_needs_a_flag_and_scores_with_its_own_reference(tmp_path):
-    """Walker2d data evaluated in HalfCheetah-v5 (same 17/6 dims): refused without the flag; with it
-    the normalised score uses D4RL's HalfCheetah reference scores, not the dataset's Walker2d ones."""
-    data = str(write_dataset(tmp_path / "w.npz", env_id="Walker2d-v5", n=400, ref=(1.629008, 4592.3)))
-    base = ["--dataset", data, "--runs-dir", str(tmp_path), *FAST, "--total-updates", "4", "--eval-every", "4",
-            "--env-id", "HalfCheetah-v5"]
-    with pytest.raises(T.UsageError, match="recorded in Walker2d-v5 but --env-id is HalfCheetah-v5"):
-        T.main(base + ["--run-name", "a"])
-    assert T.main(base + ["--run-name", "b", "--allow-env-mismatch"]) == 0
-    row = read_csv(str(tmp_path / "b" / "progress.csv"))[0]
-    expected = 100 * (float(row["eval/return"]) + 280.178953) / (12135.0 + 280.178953)
-    assert float(row["eval/normalized_score"]) == pytest.approx(expected)
+def test_the_dataset_names_the_env_and_the_reference_scores(tmp_path):
+    """The evaluation env and the normalised score's reference scores are the dataset's metadata's: Walker2d
+    data with made-up references (0, 1000) scores 100 R / 1000 in Walker2d-v5."""
+    data = str(write_dataset(tmp_path / "w.npz", env_id="Walker2d-v5", n=400, ref=(0.0, 1000.0)))
+    assert T.main(["--dataset", data, "--runs-dir", str(tmp_path), "--run-name", "w", *FAST, "--total-updates", "4",
+                   "--eval-every", "4"]) == 0
+    row = read_csv(str(tmp_path / "w" / "progress.csv"))[0]
+    assert float(row["eval/normalized_score"]) == pytest.approx(100 * float(row["eval/return"]) / 1000.0)
+    assert json.load(open(tmp_path / "w" / "config.json"))["env_id"] == "Walker2d-v5"
 
 
 # ---------------------------------------------------------------- investigations/: fork.py and episodes.py
