@@ -505,12 +505,16 @@ def make_env(data, meta):
 
 
 def machine(device):
-    """What a run repeats exactly only on: the CPU (GPU) model and the versions of Python and the libraries."""
-    cpu = platform.processor() or platform.machine()
+    """What a run repeats exactly only on: the CPU (GPU) model and the versions of Python and the libraries.
+    On Linux the CPU's model name and whether it has AVX-512 (one model name covers CPUs with and without)."""
+    cpu, lines = platform.processor() or platform.machine(), []
     if os.path.isfile("/proc/cpuinfo"):
         with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    return {"cpu": cpu, "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+            lines = f.read().splitlines()
+    cpu = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), cpu)
+    flags = next((line.split(":", 1)[1].split() for line in lines if line.startswith("flags")), None)
+    return {"cpu": cpu, "cpu_avx512": None if flags is None else "avx512f" in flags,
+            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
             "python": platform.python_version(), **{k: version(k) for k in ("torch", "numpy", "gymnasium", "mujoco")}}
 
 

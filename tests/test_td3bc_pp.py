@@ -533,7 +533,8 @@ def test_config_json_records_the_machine(dataset, tmp_path):
     assert m["gymnasium"] == gymnasium.__version__ and m["mujoco"] == mujoco.__version__
     assert isinstance(m["cpu"], str) and m["cpu"] and m["gpu"] is None
     if os.path.isfile("/proc/cpuinfo"):
-        assert f"model name\t: {m['cpu']}" in open("/proc/cpuinfo").read()
+        info = open("/proc/cpuinfo").read()
+        assert f"model name\t: {m['cpu']}" in info and m["cpu_avx512"] == (" avx512f" in info)
 
 
 def test_ctrl_c_saves_a_checkpoint_and_the_resumed_run_equals_an_uninterrupted_one(dataset, tmp_path, monkeypatch):
