@@ -640,6 +640,24 @@ def test_fork_py_a_fork_that_changes_nothing_repeats_the_run_and_one_flag_change
         FK.new_fork(d, at20, [], str(tmp_path / "bad"), total_updates=20)
 
 
+def test_top_percent_py_counts_the_rows_the_trainer_keeps():
+    """investigations/top_percent.py describes what %BC's cut keeps; its rows must be split_data's (ties in
+    file order), and its episode steps must restart after every terminal or timeout."""
+    sys.path.insert(0, os.path.join(ROOT, "investigations"))
+    import top_percent as TP
+    n, rng = 400, np.random.default_rng(3)
+    data = {"observations": np.arange(n, dtype=np.float32)[:, None], "actions": np.zeros((n, 1), np.float32),
+            "rewards": rng.integers(0, 5, n).astype(np.float32), "next_observations": np.zeros((n, 1), np.float32),
+            "terminals": np.zeros(n, bool), "timeouts": np.zeros(n, bool), "is_expert": np.arange(n) < 100}
+    for x in (10, 37.5, 90):
+        train, _ = T.split_data(data, diag_size=0, top_percent=x, seed=0)
+        assert np.array_equal(np.flatnonzero(TP.top_rows(data["rewards"], x)), train["observations"][:, 0])
+    ends = np.zeros(8, bool)
+    ends[2], ends[5] = True, True
+    assert TP.episode_steps(ends, np.zeros(8, bool)).tolist() == [0, 1, 2, 0, 1, 2, 0, 1]
+    assert TP.episode_steps(np.zeros(8, bool), ends).tolist() == [0, 1, 2, 0, 1, 2, 0, 1]
+
+
 def test_episodes_py_replays_the_runs_own_evaluation(dataset, tmp_path):
     """investigations/episodes.py looks at where a run's episodes go; it must play the very episodes the run's
     evaluation played (the same actor, state normalisation and env seeds), so its returns are progress.csv's."""
