@@ -4,6 +4,10 @@ import json
 import gymnasium as gym
 import numpy as np
 
+# Tests wait for a condition (a process's exit, a line, a file), never for a time. HANG_GUARD_S only ends a wait
+# that never would (a hung run), so it is far above any test run's cost on a loaded 2-core machine.
+HANG_GUARD_S = 1800
+
 
 def rollout(env_id, steps, seed, policy=None):
     """Transitions of `policy` (default: uniform random) in a real gymnasium env."""

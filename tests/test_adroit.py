@@ -17,13 +17,15 @@ pytest.importorskip("gymnasium_robotics")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import make_contaminated as mc  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from helpers import HANG_GUARD_S  # noqa: E402
 ENV_ID, OBS_DIM, ACT_DIM = "AdroitHandDoor-v1", 39, 28  # door episodes are 200 steps
 
 
 def run(*argv, cwd):
-    """A script of the project as a user runs it; returns (exit code, stdout + stderr). The timeout
-    only keeps a hung run from blocking CI; it is far above the run's cost, even under load."""
-    p = subprocess.run([sys.executable, *map(str, argv)], cwd=cwd, capture_output=True, text=True, timeout=1800)
+    """A script of the project as a user runs it; returns (exit code, stdout + stderr)."""
+    p = subprocess.run([sys.executable, *map(str, argv)], cwd=cwd, capture_output=True, text=True, timeout=HANG_GUARD_S)
     return p.returncode, p.stdout + p.stderr
 
 

@@ -16,7 +16,7 @@ import torch.nn as nn
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import bear_pp  # noqa: E402
-from helpers import write_dataset  # noqa: E402
+from helpers import HANG_GUARD_S, write_dataset  # noqa: E402
 
 SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bear_pp.py")
 
@@ -417,7 +417,7 @@ def start(args, cwd):
 
 
 def finish(proc):
-    out, err = proc.communicate(timeout=300)
+    out, err = proc.communicate(timeout=HANG_GUARD_S)
     return proc.returncode, out, err
 
 

@@ -18,6 +18,9 @@ sys.path.insert(0, os.path.join(ROOT, "experts"))
 import make_contaminated as M  # noqa: E402
 from evaluate_policy import episode_returns, load  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(__file__))
+from helpers import HANG_GUARD_S  # noqa: E402
+
 POLICIES = sorted(glob.glob(os.path.join(ROOT, "experts", "*_*.pt")))
 
 
@@ -281,7 +284,7 @@ def test_sigterm_in_a_subprocess_saves_and_exits_130(tmp_path):
             line = proc.stdout.readline()
         assert line.startswith("step 100 "), line
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=600)  # a safety net only
+        out, err = proc.communicate(timeout=HANG_GUARD_S)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -19,6 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import make_contaminated as mc  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(__file__))
+from helpers import HANG_GUARD_S  # noqa: E402
+
 SCRIPT = str(ROOT / "make_contaminated.py")
 
 # Appendix A, Table 3 (expert-random) and Table 4 (expert-cloned): task, N, percent, expert, non-expert.
@@ -145,7 +148,7 @@ def mc_cli(*argv, env=None):
     full = {k: v for k, v in os.environ.items() if k != "D4RL_MIRROR"}
     full.update(env or {})
     p = subprocess.run([sys.executable, SCRIPT, *map(str, argv)], capture_output=True, text=True, env=full,
-                       timeout=120)
+                       timeout=HANG_GUARD_S)
     return p.returncode, p.stdout, p.stderr
 
 

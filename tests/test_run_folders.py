@@ -22,7 +22,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 import bear_pp as B  # noqa: E402
 import make_contaminated as MC  # noqa: E402
 import td3bc_pp as T  # noqa: E402
-from helpers import write_dataset  # noqa: E402
+from helpers import HANG_GUARD_S, write_dataset  # noqa: E402
 
 TRAINERS = pytest.mark.parametrize("module", [T, B], ids=["td3bc_pp", "bear_pp"])
 FAST = ["--batch-size", "32", "--gp-repeats", "2", "--eval-episodes", "1", "--diag-size", "10", "--eval-every", "10"]
@@ -75,7 +75,7 @@ def refused(module, argv, match):
 
 
 def cli(module, *argv, cwd=None):
-    p = subprocess.run([sys.executable, script(module), *argv], capture_output=True, text=True, cwd=cwd, timeout=300)
+    p = subprocess.run([sys.executable, script(module), *argv], capture_output=True, text=True, cwd=cwd, timeout=HANG_GUARD_S)
     return p.returncode, p.stdout, p.stderr
 
 
@@ -221,7 +221,7 @@ def pasted(command, cwd):
             f.write(f'#!/bin/sh\nexec {shlex.quote(sys.executable)} "$@"\n')
         os.chmod(wrapper, 0o755)
     env = dict(os.environ, PATH=bin_dir + os.pathsep + os.environ["PATH"])
-    return subprocess.run(["bash", "-c", command], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    return subprocess.run(["bash", "-c", command], cwd=ROOT, env=env, capture_output=True, text=True, timeout=HANG_GUARD_S)
 
 
 @TRAINERS

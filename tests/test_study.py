@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import report as RR  # noqa: E402
 import reproduce as RP  # noqa: E402
-from helpers import write_dataset  # noqa: E402
+from helpers import HANG_GUARD_S, write_dataset  # noqa: E402
 
 TINY = ["--updates", "20", "--eval-every", "10", "--eval-episodes", "1", "--save-every", "10", "--seeds", "0",
         "--extra=--batch-size 32 --gp-repeats 2 --diag-size 20"]
@@ -38,7 +38,7 @@ def flag(cmd, name):
 
 # Only against hanging for ever: no test waits for a fixed time or asserts on the clock; each waits
 # for a condition (a process's exit, a file appearing) and SAFETY only ends a wait that never would.
-SAFETY = 600
+SAFETY = HANG_GUARD_S
 
 
 def run_cli(script, *args):
