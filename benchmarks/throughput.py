@@ -9,6 +9,12 @@ Each mode builds the script's networks and optimisers as its main() does and cal
 update needs no host sync. BEAR is timed after its warm-up (the actor loss with the Q term).
 Timing is after warm-up updates, the median of several repeats. Output: a table, then one JSON
 line per mode. tests/test_throughput.py runs it with a few updates, so it keeps working.
+
+    python benchmarks/throughput.py --modes bear bear_pp_closed --profile --updates 100
+
+--profile instead runs PyTorch's profiler over the updates and splits each mode's operator time into
+the parts of the update, told apart by their input shapes (docs/performance.md, "Where a BEAR update
+spends its time").
 """
 import argparse
 import json
@@ -151,6 +157,42 @@ def bench(mode, device, updates, repeats, warmup, size):
     return updates / statistics.median(times), flops_per_update(mode, args), sorted(logged)
 
 
+def part_of(shapes, args):
+    """The part of the update an operator belongs to, from its input shapes: rows of B x mmd_samples (MMD
+    samples), B x target_samples (target), B x gp_repeats (GP pairs); width 750: the VAE."""
+    dims = [tuple(s) for s in shapes if isinstance(s, (list, tuple)) and len(s)]
+    rows = {d[0] for d in dims if len(d) == 2} | {d[0] * d[1] for d in dims if len(d) == 3}
+    vae, mmd = any(750 in d for d in dims), B * getattr(args, "mmd_samples", 0)
+    if vae:
+        return "VAE samples for the MMD (no gradient)" if mmd in rows else "VAE step on the batch"
+    if B * getattr(args, "target_samples", 0) in rows:
+        return "target: both target critics at the actor's samples of s'"
+    if args.gp_lambda > 0 and B * args.gp_repeats in rows and args.gp_repeats > 1:
+        return "GP at the random actions"
+    if mmd in rows and any(len(d) > 1 and d[-1] in (256, OBS + ACT) for d in dims):
+        return "W: both critics at the behaviour samples"
+    return "the rest: critic and actor losses at the batch, elementwise work"
+
+
+def profile_parts(mode, device, updates, warmup, size):
+    """{part: share of the operators' self time} over `updates` updates, and the milliseconds per update
+    (under the profiler, so above the untimed rate)."""
+    from torch.profiler import profile
+    args, run = make_trainer(mode, device, size)
+    run(1, warmup)
+    with profile(record_shapes=True) as prof:
+        run(warmup + 1, updates)
+    parts = {}
+    for e in prof.key_averages(group_by_input_shape=True):
+        if e.key.startswith("Optimizer."):  # the wrappers; their arithmetic is in the parts above
+            part = "Adam's step and zero_grad wrappers"
+        else:
+            part = part_of(e.input_shapes, args)
+        parts[part] = parts.get(part, 0.0) + e.self_cpu_time_total
+    total = sum(parts.values())
+    return {k: v / total for k, v in sorted(parts.items(), key=lambda kv: -kv[1])}, total / 1e3 / updates
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", type=str, default="auto", choices=["auto", "cpu", "cuda"],
@@ -161,8 +203,19 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--dataset-size", type=int, default=1_000_000, help="synthetic transitions on the device")
+    p.add_argument("--profile", action="store_true", help="split each mode's CPU time into the update's parts")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.profile:
+        out = {}
+        for mode in args.modes:
+            shares, ms = profile_parts(mode, torch.device("cpu"), args.updates, args.warmup, args.dataset_size)
+            print(f"{mode}: {ms:.1f} ms of operator time per update (profiled, {cpu_name()}, "
+                  f"{torch.get_num_threads()} thread(s))")
+            for part, share in shares.items():
+                print(f"  {100 * share:5.1f} %  {part}")
+            out[mode] = shares
+        return out
     devices = [torch.device("cpu")] if args.device in ("auto", "cpu") else []
     if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()):
         devices.append(torch.device("cuda"))

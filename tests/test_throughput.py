@@ -40,3 +40,25 @@ def test_throughput_runs_every_mode_through_the_scripts_update():
     for family in ("td3bc", "bear"):
         plain, pp, closed = (by_mode[family + suffix]["gflop_per_update"] for suffix in ("", "_pp", "_pp_closed"))
         assert plain < closed < pp, (family, plain, closed, pp)
+
+
+def test_profile_splits_each_update_into_its_parts():
+    """--profile (docs/performance.md, "Where a BEAR update spends its time") assigns every operator to a
+    part of the update by its input shapes: the VAE's parts only in BEAR modes, the GP only where
+    lambda_GP > 0, W only where CR weighs the MMD at the behaviour samples; the shares sum to 1."""
+    throughput, threads = load_benchmark(), torch.get_num_threads()
+    try:
+        out = throughput.main(["--modes", "td3bc", "td3bc_pp_closed", "bear", "bear_pp_closed", "--profile",
+                               "--updates", "5", "--warmup", "0", "--dataset-size", "512"])
+    finally:
+        torch.set_num_threads(threads)
+    vae = {"VAE step on the batch", "VAE samples for the MMD (no gradient)"}
+    gp, w = "GP at the random actions", "W: both critics at the behaviour samples"
+    target = "target: both target critics at the actor's samples of s'"
+    for mode, shares in out.items():
+        assert math.isclose(sum(shares.values()), 1.0), mode
+        assert all(v >= 0 for v in shares.values()), mode
+        parts = {k for k, v in shares.items() if v > 0}
+        assert (vae <= parts) == mode.startswith("bear") and (target in parts) == mode.startswith("bear"), (mode, parts)
+        assert (gp in parts) == mode.endswith("_pp_closed"), (mode, parts)
+        assert (w in parts) == (mode == "bear_pp_closed"), (mode, parts)
