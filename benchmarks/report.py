@@ -536,12 +536,14 @@ def table1(rows, cells, levels):
         text = f"{fmt_score(c)} ({len(c.seeds)}) {st}" if c.mean is not None else st
         return c, text + (f", = {R.VARIANTS[same].name}" if same else "")
 
-    body, sums = [], {v: [] for v in COLUMNS}
+    body, sums, running = [], {v: [] for v in COLUMNS}, {v: 0 for v in COLUMNS}
     for t, s in rows:
         line = [t, label(s)]
         for v in COLUMNS:
             c, text = ours(t, s, v)
-            sums[v].append(c.mean if c is not None and c.mean is not None else None)
+            done = c is not None and c.mean is not None and all(r.done for r in c.runs)
+            sums[v].append(c.mean if done else None)  # a running cell is shown, not summed
+            running[v] += c is not None and not done and bool(c.runs)
             line.append(text + (f" · {PAPER[(t, s, v)]:.1f}" if (t, s, v) in PAPER else ""))
         body.append(line)
     total, n = ["**Total**", f"{len(rows)} cells"], len(rows)
@@ -553,7 +555,12 @@ def table1(rows, cells, levels):
         if both and sum(x for x, _ in both) > 0:
             up = 100 * (sum(y for _, y in both) / sum(x for x, _ in both) - 1)
             more.append(f"{up:+.1f} %" + ("" if len(both) == n else " there"))
-        text = "not run" if not got else f"{sum(got):,.1f}" + (f" ({'; '.join(more)})" if more else "")
+        if running[v]:
+            more.append(f"{running[v]} running, not summed")
+        if got:
+            text = f"{sum(got):,.1f}" + (f" ({'; '.join(more)})" if more else "")
+        else:
+            text = f"running ({running[v]} of {n} cells)" if running[v] else "not run"
         if None not in paper:
             text += f" · {sum(paper):,.1f}"
             if base and None not in (PAPER.get((t, s, base)) for t, s in rows):
@@ -601,11 +608,13 @@ def ablations(rows, cells, levels):
 
 
 def sources(folders, cells):
-    """Which folder gave which runs: one entry per folder, or per parent of several folders."""
-    by = {}
+    """Which folder gave which runs: one entry per folder, or one per parent whose every entry (but a README)
+    is among the folders, as PARENT/* gives them."""
+    by, given = {}, {f for f, _, _ in folders}
     for folder, _, n in folders:
-        parent = os.path.dirname(folder)  # the folders of a PARENT/* (as command_line writes it): one entry
-        key = parent if sum(os.path.dirname(f) == parent for f, _, _ in folders) > 3 else folder
+        parent = os.path.dirname(folder)
+        entries = [e for e in os.listdir(parent) if not e.lower().startswith("readme")]
+        key = parent if len(entries) > 1 and all(os.path.join(parent, e) in given for e in entries) else folder
         by[key] = by.get(key, 0) + n
     runs = {os.path.abspath(r.path): c for row in cells.values() for c in row.values() for r in c.runs}
     out = []
@@ -674,7 +683,8 @@ def build_report(folders, final_evals=None, md_path=None, plot_dir=None, hist_ro
     sec["table1"] = ["## Table 1: normalised score", "", *table1(rows, cells, levels), "", wrap(
                      f"Each cell: ours, mean ± std over {final_text}, pooled (population std; in brackets the seeds), and "
                      f"its verdict · the paper's mean (D4RL v0, 1M updates, 5 seeds). Total: the sum over the cells "
-                     f"(ours where run), the ++ variants' change against their base over the cells both ran. "
+                     f"(ours where every run has finished; a running cell is shown, not summed), the ++ variants' change "
+                     f"against their base over the cells both finished. "
                      f"Verdicts: {STANDING_RULE}. Expert level: {named}. Runs: {sources(folders, cells)}.")]
     said = claims(rows, cells, levels)
     sec["claims"] = ["## The paper's two claims, cell by cell", "", *said] if said else []

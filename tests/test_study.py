@@ -552,11 +552,12 @@ def test_table1_the_papers_seven_columns_totals_and_verdicts_by_hand(tmp_path):
     # on Expert %TD3+BC is TD3+BC run for run (X = 100): the TD3+BC cell, marked; %BC has no BC run to show
     assert t1[("hopper", "Expert")]["%TD3+BC"] == "85.0 ± 0.0 (1) holds, = TD3+BC · 112.3"
     assert t1[("hopper", "Expert")]["%BC"] == "not run · 111.8"
-    # Total: ours over the cells run; TD3+BC 85 + 90 + 84 + 20 + 80 + 70 = 429; TD3BC++ 85 + 80 + 81 + 85 + 80 +
-    # 60 = 471, +9.8 %; BEAR-QL 40 and BEAR++ 80 on one cell, +100 %; the paper's sums over these six rows
+    # Total: ours over the cells finished; TD3+BC 85 + 90 + 84 + 20 + 80 + 70 = 429; TD3BC++'s Expert cell is
+    # still running, shown but not summed: 80 + 81 + 85 + 80 + 60 = 386 over 5 cells, against TD3+BC's 344 on
+    # the same cells, +12.2 %; BEAR-QL 40 and BEAR++ 80 on one cell, +100 %; the paper's sums over these six rows
     total = t1[("Total", "")]
     assert total["TD3+BC"] == "429.0 · 672.7"
-    assert total["TD3BC++"] == "471.0 (+9.8 %) · 673.2 (+0.1 %)"
+    assert total["TD3BC++"] == "386.0 (5 of 6 cells; +12.2 % there; 1 running, not summed) · 673.2 (+0.1 %)"
     assert total["BEAR++"] == "80.0 (1 of 6 cells; +100.0 % there) · 575.9 (+55.6 %)"  # 575.9 / 370.1
     assert total["%BC"] == "not run · 273.4"
     assert "Expert level: hopper 84.7 (given with --expert-level)." in " ".join(md.split())
@@ -672,7 +673,7 @@ def test_report_table_by_hand(hand_study):
     # (not the whole curves: K = 10 gave 32.0 ± 22.7); no expert level to be found: said, not invented
     md_auto, _, _ = RR.build_report(str(hand_study), plots=False)
     assert table1_cells(md_auto)[("walker2d", "ER5")]["TD3+BC"] == "25.0 ± 5.0 (2) fails · 8.6"
-    assert "no expert level found" in md_auto and "pass --expert-level TASK=SCORE" in " ".join(md_auto.split())
+    assert "no expert level found" in " ".join(md_auto.split()) and "pass --expert-level TASK=SCORE" in " ".join(md_auto.split())
 
 
 def test_report_without_matplotlib(hand_study, monkeypatch):
