@@ -259,3 +259,39 @@ def test_the_controlled_comparison_is_the_committed_runs():
         assert cells == [f"{sum(s[-4:]) / 4:.1f}", f"{sum(s[10:20]) / 10:.1f}", f"{sum(x < 10 for x in s[10:20])} of 10",
                          f"{sum(20 <= x < 50 for x in s[10:20])} of 10",
                          f"{max(column(run, 'diag/grad_norm_policy_nonexpert')):.2f}"], (part, variant, seed)
+
+
+LAB_SEARCH = os.path.join(ROOT, "docs", "results", "lab-search")
+
+
+def test_the_40k_search_table_is_the_committed_runs():
+    """Each row of docs/results/lab-search/README.md's results table is recomputed from its run's
+    progress.csv: per window of 10 evaluations (11k-20k, 21k-30k, 31k-40k) the mean, the evaluations
+    below 10 and the mean of the last 4, then ||grad_a Q1(pi)|| on non-expert states at 20k, 30k, 40k.
+    Every finished run of the study has its row, and each config.json is Part 1's line at 40,000 updates."""
+    text = open(os.path.join(LAB_SEARCH, "README.md")).read().split("<!-- search table -->", 1)[1]
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.strip().split("\n\n", 1)[0].splitlines()[2:]]
+    finished = sorted(d for d in os.listdir(LAB_SEARCH) if os.path.isfile(os.path.join(LAB_SEARCH, d, "progress.csv"))
+                      and len(column(os.path.join(LAB_SEARCH, d), "eval/normalized_score")) == 40)
+    names = []
+    for label, *cells in rows:
+        variant, seed = label.rsplit(" s", 1)
+        name = f"{'td3bc_pp' if variant == 'TD3BC++' else 'td3bc'}__40k__s{seed}"
+        names.append(name)
+        run = os.path.join(LAB_SEARCH, name)
+        with open(os.path.join(run, "config.json")) as f:
+            config = json.load(f)
+        pp = variant == "TD3BC++"
+        expected = {"dataset": "data/hopper-ER5-50k.npz", "total_updates": 40000, "eval_every": 1000,
+                    "eval_episodes": 10, "seed": int(seed), "gp_lambda": 1.0 if pp else 0.0, "cr": pp}
+        assert {k: config[k] for k in expected} == expected, label
+        rows_ = RR.read_progress(os.path.join(run, "progress.csv"))
+        score = {int(r["step"]): r["eval/normalized_score"] for r in rows_}
+        grad = {int(r["step"]): r["diag/grad_norm_policy_nonexpert"] for r in rows_}
+        want = []
+        for start in (11, 21, 31):
+            w = [score[k * 1000] for k in range(start, start + 10)]
+            want.append(f"{sum(w) / 10:.1f} / {sum(x < 10 for x in w)} / {sum(w[-4:]) / 4:.1f}")
+        want.append(" / ".join(f"{grad[k]:.2f}" for k in (20000, 30000, 40000)))
+        assert cells == want, label
+    assert sorted(names) == finished
