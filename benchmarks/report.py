@@ -541,9 +541,9 @@ def table1(rows, cells, levels):
         line = [t, label(s)]
         for v in COLUMNS:
             c, text = ours(t, s, v)
-            done = c is not None and c.mean is not None and all(r.done for r in c.runs)
-            sums[v].append(c.mean if done else None)  # a running cell is shown, not summed
-            running[v] += c is not None and not done and bool(c.runs)
+            runs_on = standing(c, levels[t]) == "running"  # a running cell is shown, not summed
+            sums[v].append(c.mean if c is not None and c.mean is not None and not runs_on else None)
+            running[v] += runs_on
             line.append(text + (f" · {PAPER[(t, s, v)]:.1f}" if (t, s, v) in PAPER else ""))
         body.append(line)
     total, n = ["**Total**", f"{len(rows)} cells"], len(rows)
