@@ -170,28 +170,30 @@ def part1_table():
 
 
 def test_the_pages_part1_numbers_are_the_committed_runs():
-    """Every score and gradient in the lab's 3-seed table is recomputed from docs/results/lab/*/progress.csv:
-    final = mean of the last K = 4 of 20 evaluations (report.py's rule), the mean and the count below 10 over
-    the evaluations at 11k-20k, and the largest ||grad_a Q1(pi)|| on non-expert states."""
+    """Every number in the lab's 5-seed table is recomputed from docs/results/lab-search/*/progress.csv:
+    final = mean of the last K = 8 of 40 evaluations (lab.py's and report.py's rule), the mean and the count
+    below 10 over the evaluations at 31k-40k, the largest ||grad_a Q1(pi)|| on non-expert states, and the Q
+    of the held-out non-expert actions at the last evaluation. Each run's config.json is Part 1's line."""
     table = part1_table()
-    assert sorted(table) == [0, 1, 2]
+    assert sorted(table) == [0, 1, 2, 3, 4]
     for seed, cells in table.items():
-        got = []
-        runs = [os.path.join(ROOT, "docs", "results", "lab", f"{v}__s{seed}") for v in ("td3bc", "td3bc_pp")]
+        runs = [os.path.join(ROOT, "docs", "results", "lab-search", f"{v}__40k__s{seed}") for v in ("td3bc", "td3bc_pp")]
         for r, (gp, cr) in zip(runs, ((0.0, False), (1.0, True))):  # TD3+BC, then TD3BC++, as Part 1's lines
             with open(os.path.join(r, "config.json")) as f:
                 config = json.load(f)
-            assert ({k: config[k] for k in ("dataset", "seed", "total_updates", "eval_every", "gp_lambda", "cr")}
-                    == {"dataset": "data/hopper-ER5-50k.npz", "seed": seed, "total_updates": 20000, "eval_every": 1000,
-                        "gp_lambda": gp, "cr": cr}), r
+            assert ({k: config[k] for k in ("dataset", "seed", "total_updates", "eval_every", "eval_episodes",
+                                            "gp_lambda", "cr")}
+                    == {"dataset": "data/hopper-ER5-50k.npz", "seed": seed, "total_updates": 40000, "eval_every": 1000,
+                        "eval_episodes": 10, "gp_lambda": gp, "cr": cr}), r
         scores = [column(r, "eval/normalized_score") for r in runs]
-        assert [len(s) for s in scores] == [20, 20]
-        assert RR.final_k(20) == 4  # the "final" column: lab.py's K for 20 evaluations
-        got += [f"{sum(s[-4:]) / 4:.1f}" for s in scores]
-        got += [f"{sum(s[10:20]) / 10:.1f}" for s in scores]
-        got += [f"{sum(x < 10 for x in s[10:20])} of 10" for s in scores]
+        assert [len(s) for s in scores] == [40, 40]
+        assert RR.final_k(40) == 8  # the "final" column: lab.py's K for 40 evaluations
+        got = [f"{sum(s[-8:]) / 8:.1f}" for s in scores]
+        got += [f"{sum(s[30:40]) / 10:.1f}" for s in scores]
+        got += [f"{sum(x < 10 for x in s[30:40])} of 10" for s in scores]
         got += [f"{max(column(r, 'diag/grad_norm_policy_nonexpert')):.2f}" for r in runs]
-        assert cells[:8] == got, seed
+        got += [f"{column(r, 'diag/q_nonexpert_mean')[-1]:.1f}" for r in runs]
+        assert cells == got, seed
 
 
 # The exercise table's rows: name -> (folder under docs/results/lab, the config it must have been run with)
@@ -203,22 +205,23 @@ EXERCISES = {"GP off: CR alone": ("ex_gp_off", {"gp_lambda": 0.0, "cr": True, "g
 
 
 def test_the_pages_exercise_numbers_are_the_committed_runs():
-    """Each exercise row is recomputed from its committed progress.csv (as Part 1's table), and its run's
-    config.json has the one change the row names, at Part 1's length and dataset otherwise."""
+    """Each exercise row is recomputed from its committed progress.csv by Part 1's rules (final = the last 8
+    of 40 evaluations; mean and falls over 31k-40k), and its run's config.json has the one change the row
+    names, at Part 1's 40,000 updates and dataset otherwise."""
     text = open(PAGE).read().split("<!-- exercise table -->", 1)[1].split("\n\n", 1)[0]
     rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.strip().splitlines()[2:]]
     assert sorted({r[0] for r in rows}) == sorted(EXERCISES) and len(rows) == 2 * len(EXERCISES)
     for name, _change, seed, *cells in rows:
         folder, want = EXERCISES[name]
-        run = os.path.join(ROOT, "docs", "results", "lab", f"{folder}__s{seed}")
+        run = os.path.join(ROOT, "docs", "results", "lab", f"{folder}__40k__s{seed}")
         with open(os.path.join(run, "config.json")) as f:
             config = json.load(f)
-        expected = {"dataset": "data/hopper-ER5-50k.npz", "total_updates": 20000, "eval_every": 1000,
+        expected = {"dataset": "data/hopper-ER5-50k.npz", "total_updates": 40000, "eval_every": 1000,
                     "eval_episodes": 10, "seed": int(seed), **want}
         assert {k: config[k] for k in expected} == expected, name
         s = column(run, "eval/normalized_score")
-        assert len(s) == 20
-        assert cells == [f"{sum(s[-4:]) / 4:.1f}", f"{sum(s[10:20]) / 10:.1f}", f"{sum(x < 10 for x in s[10:20])} of 10",
+        assert len(s) == 40
+        assert cells == [f"{sum(s[-8:]) / 8:.1f}", f"{sum(s[30:40]) / 10:.1f}", f"{sum(x < 10 for x in s[30:40])} of 10",
                          f"{max(column(run, 'diag/grad_norm_policy_nonexpert')):.2f}"], (name, seed)
 
 
