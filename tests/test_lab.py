@@ -298,3 +298,36 @@ def test_the_40k_search_table_is_the_committed_runs():
         want.append(" / ".join(f"{grad[k]:.2f}" for k in (20000, 30000, 40000)))
         assert cells == want, label
     assert sorted(names) == finished
+
+
+LAB_BEAR = os.path.join(ROOT, "docs", "results", "lab-bear")
+
+
+def test_the_lab_sized_bear_table_is_the_committed_runs():
+    """Each row of docs/results/lab-bear/README.md's table is recomputed from its run's progress.csv: over
+    the 10 evaluations of 11k-20k the mean, the count below 10 and the mean of the last 4; the best of the 20
+    evaluations and where it came; the mean Q of the held-out expert and non-expert actions, and
+    ||grad_a Q1(pi)|| on non-expert states, at 5k, 10k, 15k and 20k. Each config.json is the README's line:
+    --preset paper, a 5,000-update warm-up, 20,000 updates, and BEAR-QL = BEAR++ without GP (Eq. 10) and CR."""
+    text = open(os.path.join(LAB_BEAR, "README.md")).read().split("<!-- bear table -->", 1)[1]
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.strip().split("\n\n", 1)[0].splitlines()[2:]]
+    assert rows
+    for label, *cells in rows:
+        variant, seed = label.rsplit(" s", 1)
+        run = os.path.join(LAB_BEAR, f"{'bear_pp' if variant == 'BEAR++' else 'bear_ql'}__s{seed}")
+        with open(os.path.join(run, "config.json")) as f:
+            config = json.load(f)
+        pp = variant == "BEAR++"
+        expected = {"dataset": "data/hopper-ER5-50k.npz", "preset": "paper", "warmup_steps": 5000,
+                    "total_updates": 20000, "eval_every": 1000, "eval_episodes": 10, "seed": int(seed),
+                    "gp_lambda": 1.0 if pp else 0.0, "cr": pp}
+        assert {k: config[k] for k in expected} == expected, label
+        by_step = {int(r["step"]): r for r in RR.read_progress(os.path.join(run, "progress.csv"))}
+        s = [by_step[k * 1000]["eval/normalized_score"] for k in range(1, 21)]
+        w, best = s[10:20], max(range(20), key=lambda i: s[i])
+
+        at = [" / ".join(format(by_step[k][key], fmt) for k in (5000, 10000, 15000, 20000))
+              for key, fmt in (("diag/q_expert_mean", ".0f"), ("diag/q_nonexpert_mean", ".0f"),
+                               ("diag/grad_norm_policy_nonexpert", ".1f"))]
+        assert cells == [f"{sum(w) / 10:.1f} / {sum(x < 10 for x in w)} / {sum(w[-4:]) / 4:.1f}",
+                         f"{s[best]:.1f} ({best + 1}k)", *at], label
