@@ -882,7 +882,8 @@ def cli():
         print("error: " + " ".join(str(e).split()), file=sys.stderr)  # one line, even around a library's message
         sys.exit(2)
     except KeyboardInterrupt:
-        print("stopped at once; the run folder keeps its last checkpoint (continue with --resume)", file=sys.stderr)
+        print("stopped at once; the run folder keeps the checkpoint it last saved, if any (continue with --resume; "
+              "with none, start it again with --overwrite)", file=sys.stderr)
         sys.exit(130)
 # ---- end shared -------------------------------------------------------------------------------
 
