@@ -53,12 +53,12 @@ def parse_args(argv=None):
     g = p.add_argument_group("BEAR-QL (Kumar et al. 2019; rlkit settings of d4rl_evaluations)")
     g.add_argument("--total-updates", type=int, default=None,
                    help="default 1,000,000 (paper); with --resume: continue the run up to N updates")
-    g.add_argument("--batch-size", type=int, default=256)
-    g.add_argument("--discount", type=float, default=0.99)
+    g.add_argument("--batch-size", type=int, default=256, help="transitions per update (minibatch)")
+    g.add_argument("--discount", type=float, default=0.99, help="discount gamma of the TD target")
     g.add_argument("--tau", type=float, default=0.005, help="soft target update of the critics, every step")
-    g.add_argument("--lr-actor", type=float, default=1e-4)
-    g.add_argument("--lr-critic", type=float, default=3e-4)
-    g.add_argument("--lr-vae", type=float, default=3e-4)
+    g.add_argument("--lr-actor", type=float, default=1e-4, help="Adam learning rate of the actor")
+    g.add_argument("--lr-critic", type=float, default=3e-4, help="Adam learning rate of the critics")
+    g.add_argument("--lr-vae", type=float, default=3e-4, help="Adam learning rate of the VAE")
     g.add_argument("--lr-alpha", type=float, default=1e-3, help="Adam on log alpha (Lagrange multiplier)")
     g.add_argument("--target-samples", type=int, default=10, help="actor samples at s' in the target")
     g.add_argument("--target-mix", type=float, default=0.75,
@@ -102,17 +102,18 @@ def parse_args(argv=None):
     g.add_argument("--dataset", type=str, default=None, help="contaminated-v1 .npz (make_contaminated.py); none: "
                    "data/hopper-ER5-50k.npz, docs/lab.md's, built once from the bundled experts")
     g.add_argument("--run-name", type=str, default=None, help="default: <setting>__bear_pp__<seed>__<time>")
-    g.add_argument("--runs-dir", type=str, default="runs")
+    g.add_argument("--runs-dir", type=str, default="runs", help="where run folders are created")
     g.add_argument("--resume", type=str, default=None, help="RUN_DIR: continue it with the flags in its checkpoint")
     g.add_argument("--overwrite", action="store_true", help="start an existing --run-name again from scratch")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--device", type=str, default="auto", choices=["auto", "cpu", "cuda"])
+    g.add_argument("--seed", type=int, default=0, help="seeds torch, the minibatches and the env")
+    g.add_argument("--device", type=str, default="auto", choices=["auto", "cpu", "cuda"],
+                   help="auto: cuda if available")
     g.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     g.add_argument("--diag-size", type=int, default=1000,
                    help="held-out expert and non-expert transitions each, for the diag/ metrics")
     g = p.add_argument_group("evaluation and logging")
-    g.add_argument("--eval-every", type=int, default=5000)
-    g.add_argument("--eval-episodes", type=int, default=10)
+    g.add_argument("--eval-every", type=int, default=5000, help="evaluate every N updates")
+    g.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
     g.add_argument("--save-every", type=int, default=50_000, help="checkpoint every N updates (0: never)")
     return p.parse_args(argv)
 

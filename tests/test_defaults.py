@@ -94,6 +94,17 @@ def test_every_flag_has_one_row_with_a_source(module):
 
 
 @pytest.mark.parametrize("module", [T, B], ids=["td3bc_pp", "bear_pp"])
+def test_help_shows_every_flags_default(module, capsys):
+    """Pins `--help` to name each flag's default: argparse prints it only for a flag with a help text, so a
+    flag added without one would leave a user of --help guessing the value it runs with."""
+    with pytest.raises(SystemExit):
+        module.parse_args(["--help"])
+    entries = re.split(r"\n  (?=--)", capsys.readouterr().out.split("options:", 1)[1])[1:]
+    assert len(entries) == len(vars(module.parse_args([])))
+    assert [e.split()[0] for e in entries if "(default:" not in " ".join(e.split())] == []
+
+
+@pytest.mark.parametrize("module", [T, B], ids=["td3bc_pp", "bear_pp"])
 def test_defaults_equal_the_table(module, recorded):
     """Pins every default a run records to its table's, so a default cannot drift unseen.
 
