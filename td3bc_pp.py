@@ -82,7 +82,8 @@ def parse_args(argv=None):
     g.add_argument("--runs-dir", type=str, default="runs", help="where run folders are created")
     g.add_argument("--resume", type=str, default=None, help="RUN_DIR: continue it with the flags in its checkpoint")
     g.add_argument("--overwrite", action="store_true", help="start an existing --run-name again from scratch")
-    g.add_argument("--seed", type=int, default=0, help="seeds torch, the minibatches and the env")
+    g.add_argument("--seed", type=int, default=0,
+                   help="seeds torch (networks, minibatches), the held-out split and the evaluation episodes")
     g.add_argument("--device", type=str, default="auto", choices=["auto", "cpu", "cuda"],
                    help="auto: cuda if available")
     g.add_argument("--threads", type=int, default=1, help="torch CPU threads")
