@@ -509,7 +509,7 @@ def read_d4rl(path, task=None, medium_expert_split=MEDIUM_EXPERT_SPLIT):
                                      if "next_observations" in raw else None,
                                      max_episode_steps=TASKS[task].limit if task else None)
 
-    info = {"path": os.path.abspath(path), "rows": n}
+    info = {"rows": n}  # the file is named by the source's spec and sha256, not by where it lay
     if source_kind(os.path.basename(path)) != "medium-expert":
         return convert(slice(None)), info
     s = medium_expert_split
@@ -613,7 +613,7 @@ def read_npz(path):
         raise UsageError(f"{path}: metadata format is {meta.get('format')!r}, not {FORMAT!r}; see docs/datasets.md")
     ref = (meta["ref_min_score"], meta["ref_max_score"]) if meta.get("ref_max_score") is not None else None
     # The file's own sources go along (a file built from another keeps the provenance of that one's rows)
-    info = {"path": os.path.abspath(path), "setting": meta.get("setting"), "sources": meta.get("sources")}
+    info = {"setting": meta.get("setting"), "sources": meta.get("sources")}
     return arrays, {k: v for k, v in info.items() if v is not None}, meta.get("env_id"), ref
 
 

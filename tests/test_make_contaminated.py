@@ -431,6 +431,27 @@ def test_sources_of_different_envs_are_refused(tmp_path, outdir, capsys):
     assert mc_load(outdir / "ok.npz")[1]["env_id"] == "Walker2d-v5"
 
 
+def test_a_build_gives_the_same_bytes_in_any_folder(tmp_path, capsys, monkeypatch):
+    """A dataset is named by its sources' specs and sha256 (docs/datasets.md's `sources`), not by the folder
+    they lay in: the same command on the same input files, run in two folders, writes the same bytes, for
+    npz and D4RL sources and for a file built from a file built here (its sources' sources)."""
+    built = []
+    for place in ("first", "second"):
+        home = tmp_path / place / "work"
+        home.mkdir(parents=True)
+        monkeypatch.chdir(home)
+        mc_npz_file(Path("walker.npz"), "Walker2d-v5")  # relative: the same inputs in both folders
+        mc_d4rl_file(Path("walker2d_expert.hdf5"), [100, 100], task="walker2d")
+        for argv in (["--expert", "d4rl:walker2d_expert.hdf5", "--non-expert", "npz:walker.npz", "--ratio", 0.1,
+                      "--out", "mix.npz"],
+                     ["--expert", "npz:mix.npz", "--ratio", 0, "--out", "copy.npz"]):
+            rc, _, err = mc_main(capsys, *argv)
+            assert rc == 0, err
+        built.append([(home / f).read_bytes() for f in ("mix.npz", "copy.npz")])
+    assert built[0] == built[1]
+    assert str(tmp_path) not in json.dumps(mc_load(tmp_path / "first" / "work" / "copy.npz")[1])
+
+
 # ---------------------------------------------------------------------------------------------------
 # Rollouts in real gymnasium MuJoCo envs
 
