@@ -343,7 +343,7 @@ def pair_verdict(b, p, level, base="TD3+BC", plus="TD3BC++"):
         return f"both hold, {plus} ≥ {base} − {COSTS_NOTHING:g}" if gap >= -COSTS_NOTHING else f"both hold, {plus} lower"
     if ps == "holds":
         return f"{base} {bs}, {plus} holds"
-    return f"{base} holds, {plus} {ps}" if bs == "holds" else "neither holds"
+    return f"{base} holds, {plus} {ps}" if bs == "holds" else f"neither {base} nor {plus} holds"
 
 
 # ---------------------------------------------------------------- the expert level

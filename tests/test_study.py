@@ -587,7 +587,7 @@ def test_the_papers_two_claims_cell_by_cell_by_hand(tmp_path):
             "TD3BC++ holds 4, partial 1.") in part
     for line in ("- TD3+BC fails, TD3BC++ holds: 1 (hopper ER3)", "- TD3+BC falls, TD3BC++ holds: 1 (hopper ER5)",
                  "- both hold, TD3BC++ ≥ TD3+BC − 5: 1 (hopper ER1)", "- both hold, TD3BC++ lower: 1 (hopper EM)",
-                 "- neither holds: 1 (hopper ER7)", "- BEAR-QL fails, BEAR++ holds: 1 (hopper ER3)"):
+                 "- neither TD3+BC nor TD3BC++ holds: 1 (hopper ER7)", "- BEAR-QL fails, BEAR++ holds: 1 (hopper ER3)"):
         assert line in part
     assert "hopper Expert" not in part  # a run is unfinished
 
